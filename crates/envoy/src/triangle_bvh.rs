@@ -1,0 +1,214 @@
+//! [`TriangleBvh`]: a BVH over a triangle mesh, ready for ray queries.
+
+use crate::build::{BuildOptions, build_bvh2};
+use crate::bvh::{Bvh2, BvhStats};
+use crate::intersect::intersect_pluecker;
+use crate::traverse::{Counters, LeafQuery, RayStats, traverse_bvh2};
+use crate::{Hit, Ray, TriangleMesh};
+use envoy_math::{Aabb, Vec3};
+use rayon::prelude::*;
+
+/// Rays per rayon task in the batch queries: large enough to amortise scheduling, small
+/// enough to balance two cores on uneven rays.
+const RAYS_PER_TASK: usize = 256;
+
+/// A triangle mesh's BVH together with the triangles copied into leaf order.
+///
+/// Leaves then read their triangles from consecutive memory, with no index indirection; the
+/// copy costs 36 bytes per triangle. Hits report the caller's original triangle index.
+#[derive(Clone, Debug)]
+pub struct TriangleBvh {
+    bvh: Bvh2,
+    /// `tris[k]` is triangle `bvh.prim_indices[k]`.
+    tris: Vec<[Vec3; 3]>,
+    options: BuildOptions,
+}
+
+impl TriangleBvh {
+    /// Builds a BVH over `mesh` with `options`, on the current rayon pool (call inside
+    /// [`rayon::ThreadPool::install`] to choose the thread count). Triangles with a NaN or
+    /// infinite vertex are left out: nothing hits them.
+    pub fn build(mesh: &TriangleMesh<'_>, options: &BuildOptions) -> Self {
+        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+            .into_par_iter()
+            .map(|i| mesh.triangle_bounds(i))
+            .collect();
+        let bvh = build_bvh2(&boxes, options);
+        let tris = bvh
+            .prim_indices
+            .par_iter()
+            .map(|&i| mesh.triangle(i as usize))
+            .collect();
+        Self {
+            bvh,
+            tris,
+            options: *options,
+        }
+    }
+
+    /// The tree.
+    pub fn bvh(&self) -> &Bvh2 {
+        &self.bvh
+    }
+
+    /// The options it was built with.
+    pub fn options(&self) -> &BuildOptions {
+        &self.options
+    }
+
+    /// Triangles in the tree (those with non-finite vertices are not).
+    pub fn triangle_count(&self) -> usize {
+        self.tris.len()
+    }
+
+    /// Bounds of every triangle in the tree.
+    pub fn bounds(&self) -> Aabb {
+        self.bvh.bounds()
+    }
+
+    /// Tree statistics; `memory_bytes` includes the leaf-ordered triangle copy.
+    pub fn stats(&self) -> BvhStats {
+        let mut s = self.bvh.stats();
+        s.memory_bytes += std::mem::size_of_val(self.tris.as_slice());
+        s
+    }
+
+    /// The closest hit along `ray` within `[tmin, tmax]`, or `None`.
+    #[inline]
+    pub fn intersect(&self, ray: &Ray) -> Option<Hit> {
+        self.closest(ray, &mut ())
+    }
+
+    /// As [`TriangleBvh::intersect`], adding the work done to `stats`.
+    pub fn intersect_counted(&self, ray: &Ray, stats: &mut RayStats) -> Option<Hit> {
+        stats.rays += 1;
+        self.closest(ray, stats)
+    }
+
+    /// Some hit along `ray` within `[tmin, tmax]` (the first found, not the closest), or `None`.
+    #[inline]
+    pub fn intersect_any(&self, ray: &Ray) -> Option<Hit> {
+        self.any(ray, &mut ())
+    }
+
+    /// True when anything lies along `ray` within `[tmin, tmax]`: the shadow-ray query.
+    #[inline]
+    pub fn occluded(&self, ray: &Ray) -> bool {
+        self.any(ray, &mut ()).is_some()
+    }
+
+    /// As [`TriangleBvh::intersect_any`], adding the work done to `stats`.
+    pub fn intersect_any_counted(&self, ray: &Ray, stats: &mut RayStats) -> Option<Hit> {
+        stats.rays += 1;
+        self.any(ray, stats)
+    }
+
+    /// Closest hits for many rays, in parallel on the current rayon pool. `hits[i]` receives
+    /// ray `i`'s hit or [`Hit::MISS`]. Panics if the slices differ in length.
+    pub fn intersect_batch(&self, rays: &[Ray], hits: &mut [Hit]) {
+        self.batch(rays, hits, |r, _| Hit::from_option(self.intersect(r)));
+    }
+
+    /// As [`TriangleBvh::intersect_batch`], returning the work done.
+    pub fn intersect_batch_counted(&self, rays: &[Ray], hits: &mut [Hit]) -> RayStats {
+        self.batch(rays, hits, |r, s| {
+            Hit::from_option(self.intersect_counted(r, s))
+        })
+    }
+
+    /// Any-hit queries for many rays in parallel; `hits[i]` is some hit of ray `i` or
+    /// [`Hit::MISS`]. Panics if the slices differ in length.
+    pub fn intersect_any_batch(&self, rays: &[Ray], hits: &mut [Hit]) {
+        self.batch(rays, hits, |r, _| Hit::from_option(self.intersect_any(r)));
+    }
+
+    /// As [`TriangleBvh::intersect_any_batch`], returning the work done.
+    pub fn intersect_any_batch_counted(&self, rays: &[Ray], hits: &mut [Hit]) -> RayStats {
+        self.batch(rays, hits, |r, s| {
+            Hit::from_option(self.intersect_any_counted(r, s))
+        })
+    }
+
+    fn batch<F>(&self, rays: &[Ray], hits: &mut [Hit], f: F) -> RayStats
+    where
+        F: Fn(&Ray, &mut RayStats) -> Hit + Sync,
+    {
+        assert_eq!(rays.len(), hits.len(), "one hit slot per ray");
+        rays.par_chunks(RAYS_PER_TASK)
+            .zip(hits.par_chunks_mut(RAYS_PER_TASK))
+            .map(|(rays, hits)| {
+                let mut stats = RayStats::default();
+                for (r, h) in rays.iter().zip(hits) {
+                    *h = f(r, &mut stats);
+                }
+                stats
+            })
+            .reduce(RayStats::default, RayStats::merge)
+    }
+
+    #[inline(always)]
+    fn closest<C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
+        self.query::<false, C>(ray, counters)
+    }
+
+    #[inline(always)]
+    fn any<C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
+        self.query::<true, C>(ray, counters)
+    }
+
+    #[inline(always)]
+    fn query<const ANY: bool, C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
+        if !ray.is_valid() {
+            return None;
+        }
+        let mut q = TriangleQuery::<ANY> {
+            tris: &self.tris,
+            ids: &self.bvh.prim_indices,
+            ray: *ray,
+            hit: None,
+        };
+        traverse_bvh2(&self.bvh.nodes, ray, &mut q, counters);
+        q.hit
+    }
+}
+
+/// The leaf test for triangles: closest hit (`ANY = false`) or first hit (`ANY = true`).
+struct TriangleQuery<'a, const ANY: bool> {
+    tris: &'a [[Vec3; 3]],
+    ids: &'a [u32],
+    /// The ray, its `tmax` shrunk to the closest hit so far.
+    ray: Ray,
+    hit: Option<Hit>,
+}
+
+impl<const ANY: bool> LeafQuery for TriangleQuery<'_, ANY> {
+    const ANY_HIT: bool = ANY;
+
+    #[inline(always)]
+    fn tmax(&self) -> f32 {
+        self.ray.tmax
+    }
+
+    #[inline(always)]
+    fn leaf(&mut self, first: u32, count: u32) -> bool {
+        let range = first as usize..(first + count) as usize;
+        let mut found = false;
+        for (tri, &id) in self.tris[range.clone()].iter().zip(&self.ids[range]) {
+            let r = &self.ray;
+            if let Some(h) = intersect_pluecker(r.origin, r.dir, r.tmin, r.tmax, tri) {
+                self.ray.tmax = h.t;
+                self.hit = Some(Hit {
+                    t: h.t,
+                    prim: id,
+                    u: h.u,
+                    v: h.v,
+                });
+                found = true;
+                if ANY {
+                    break;
+                }
+            }
+        }
+        found
+    }
+}

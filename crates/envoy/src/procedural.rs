@@ -69,7 +69,12 @@ impl MeshBuilder {
         let point = |ring: u32, seg: u32| {
             let theta = PI * ring as f32 / rings as f32;
             let phi = 2.0 * PI * (seg % segments) as f32 / segments as f32;
-            center + Vec3::new(theta.sin() * phi.cos(), theta.cos(), theta.sin() * phi.sin()) * radius
+            center
+                + Vec3::new(
+                    theta.sin() * phi.cos(),
+                    theta.cos(),
+                    theta.sin() * phi.sin(),
+                ) * radius
         };
         let north = self.vertex(point(0, 0));
         let base = self.positions.len() as u32;
@@ -95,7 +100,14 @@ impl MeshBuilder {
     }
 
     /// Appends a closed torus around the y axis: `2·major·minor` triangles.
-    pub fn torus(&mut self, center: Vec3, major_radius: f32, minor_radius: f32, major: u32, minor: u32) {
+    pub fn torus(
+        &mut self,
+        center: Vec3,
+        major_radius: f32,
+        minor_radius: f32,
+        major: u32,
+        minor: u32,
+    ) {
         self.grid(major.max(3), minor.max(3), true, true, |s, t| {
             let (u, v) = (2.0 * PI * s, 2.0 * PI * t);
             let ring = major_radius + minor_radius * v.cos();
@@ -128,11 +140,11 @@ pub fn sphere(rings: u32, segments: u32) -> TriangleMesh<'static> {
 }
 
 /// The built-in demo scene: a rippled ground, a large sphere, a torus and a ring of small
-/// spheres; about `detail²·5` triangles (`detail = 100` gives about 62k, 300 about 560k).
+/// spheres; about `10·detail²` triangles (`detail = 100` gives about 100k, 200 about 400k).
 pub fn demo_scene(detail: u32) -> TriangleMesh<'static> {
     let d = detail.max(4);
     let mut b = MeshBuilder::new();
-    b.ground(0.0, 12.0, d);
+    b.ground(0.0, 10.0, d);
     b.sphere(Vec3::new(-1.2, 1.5, 0.0), 1.5, d, 2 * d);
     b.torus(Vec3::new(2.0, 0.6, 0.8), 1.2, 0.45, 2 * d, d / 2);
     for i in 0..8 {

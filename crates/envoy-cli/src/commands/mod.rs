@@ -1,0 +1,15 @@
+//! One module per `envoy` command.
+
+pub mod demo;
+pub mod info;
+pub mod rays;
+pub mod render;
+pub mod stats;
+pub mod trace;
+
+use envoy::Builder;
+
+/// Parses a `--builder` value.
+pub fn parse_builder(s: &str) -> Result<Builder, String> {
+    s.parse::<Builder>().map_err(|e| e.to_string())
+}

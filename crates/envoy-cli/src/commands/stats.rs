@@ -1,0 +1,84 @@
+//! `envoy stats --mesh MESH [--builder NAME] [--json]`.
+
+use crate::common::{load_mesh, millions_per_s, thread_pool, timed};
+use anyhow::Result;
+use envoy::{BuildOptions, Builder, TriangleBvh};
+
+/// Arguments of `envoy stats`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Mesh file or builtin:NAME.
+    #[arg(long)]
+    pub mesh: String,
+    /// BVH builder (default: the best available).
+    #[arg(long, value_parser = super::parse_builder, default_value_t = Builder::best())]
+    pub builder: Builder,
+    /// Threads for building (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `envoy stats`.
+pub fn run(a: &Args) -> Result<()> {
+    let mesh = load_mesh(&a.mesh)?;
+    let pool = thread_pool(a.threads)?;
+    let (bvh, build_ms) = pool
+        .install(|| timed(|| TriangleBvh::build(&mesh, &BuildOptions::with_builder(a.builder))));
+    let s = bvh.stats();
+    if a.json {
+        let v = serde_json::json!({
+            "builder": a.builder.name(),
+            "triangles": mesh.triangle_count(),
+            "threads": pool.current_num_threads(),
+            "build_ms": build_ms,
+            "mprims_per_s": millions_per_s(mesh.triangle_count(), build_ms),
+            "nodes": s.nodes,
+            "internal_nodes": s.internal_nodes,
+            "leaves": s.leaves,
+            "primitives": s.primitives,
+            "depth": s.depth,
+            "mean_leaf_size": s.mean_leaf_size(),
+            "leaf_size_histogram": s.leaf_size_histogram,
+            "sah_cost": s.sah_cost,
+            "sah_constants": { "traversal": 1.0, "intersection": 1.0 },
+            "memory_bytes": s.memory_bytes,
+        });
+        println!("{v}");
+    } else {
+        println!("builder            {}", a.builder);
+        println!("triangles          {}", mesh.triangle_count());
+        println!(
+            "build              {build_ms:.1} ms ({:.2} Mprims/s, {} threads)",
+            millions_per_s(mesh.triangle_count(), build_ms),
+            pool.current_num_threads()
+        );
+        println!(
+            "nodes              {} ({} internal, {} leaves)",
+            s.nodes, s.internal_nodes, s.leaves
+        );
+        println!("depth              {}", s.depth);
+        println!("mean leaf size     {:.2}", s.mean_leaf_size());
+        println!(
+            "SAH cost           {:.3} (C_trav = 1, C_isect = 1)",
+            s.sah_cost
+        );
+        println!(
+            "memory             {} bytes ({:.1} per triangle)",
+            s.memory_bytes,
+            s.memory_bytes as f64 / mesh.triangle_count().max(1) as f64
+        );
+        println!("leaf sizes         size: leaves");
+        for (size, &n) in s
+            .leaf_size_histogram
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n > 0)
+        {
+            println!("                   {size:>4}: {n}");
+        }
+    }
+    Ok(())
+}

@@ -149,11 +149,16 @@ impl<'a> TriangleMesh<'a> {
         (0..self.triangle_count()).map(move |i| self.triangle(i))
     }
 
-    /// The bounding box of triangle `i`.
+    /// The bounding box of triangle `i`; [`Aabb::EMPTY`] when a vertex is NaN or infinite (box
+    /// arithmetic would silently drop a NaN coordinate), so builders leave the triangle out.
     #[inline]
     pub fn triangle_bounds(&self, i: usize) -> Aabb {
         let [a, b, c] = self.triangle(i);
-        Aabb::from_point(a).grow_point(b).grow_point(c)
+        if a.is_finite() && b.is_finite() && c.is_finite() {
+            Aabb::from_point(a).grow_point(b).grow_point(c)
+        } else {
+            Aabb::EMPTY
+        }
     }
 
     /// The mesh with its data copied into owned arrays.

@@ -32,8 +32,8 @@ pub mod bvh;
 pub mod intersect;
 pub mod mesh;
 pub mod procedural;
-pub mod rays;
 mod ray;
+pub mod rays;
 pub mod traverse;
 mod triangle_bvh;
 

@@ -52,7 +52,9 @@ impl FromStr for RayKind {
         RayKind::ALL
             .into_iter()
             .find(|k| k.name().eq_ignore_ascii_case(s))
-            .ok_or_else(|| format!("unknown ray kind '{s}' (expected primary, incoherent or center)"))
+            .ok_or_else(|| {
+                format!("unknown ray kind '{s}' (expected primary, incoherent or center)")
+            })
     }
 }
 
@@ -126,7 +128,11 @@ impl Camera {
     /// The standard camera for `bounds`: 45° field of view, from a fixed direction above and
     /// to one side of the bounds' centre, far enough for the bounding sphere to fill the view.
     pub fn looking_at(bounds: &Aabb) -> Self {
-        let center = if bounds.is_valid() { bounds.center() } else { Vec3::ZERO };
+        let center = if bounds.is_valid() {
+            bounds.center()
+        } else {
+            Vec3::ZERO
+        };
         let radius = if bounds.is_valid() {
             (bounds.extent().length() * 0.5).max(1e-6)
         } else {
@@ -181,7 +187,14 @@ pub fn generate_rays(kind: RayKind, bounds: &Aabb, count: usize, seed: u64) -> V
             let side = (count as f64).sqrt().ceil().max(1.0) as u32;
             let cam = Camera::looking_at(&b);
             (0..count as u64)
-                .map(|i| cam.ray((i % side as u64) as u32, (i / side as u64) as u32, side, side))
+                .map(|i| {
+                    cam.ray(
+                        (i % side as u64) as u32,
+                        (i / side as u64) as u32,
+                        side,
+                        side,
+                    )
+                })
                 .collect()
         }
         RayKind::Incoherent => (0..count)

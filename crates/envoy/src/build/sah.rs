@@ -28,7 +28,10 @@ pub(crate) fn build(prims: BuildPrims, options: &BuildOptions) -> Bvh2 {
         let mut ids = prims.ids.clone();
         // Ties broken by id, so the tree does not depend on the sort's internals.
         ids.sort_unstable_by(|&a, &b| {
-            let (ca, cb) = (prims.centers[a as usize][axis], prims.centers[b as usize][axis]);
+            let (ca, cb) = (
+                prims.centers[a as usize][axis],
+                prims.centers[b as usize][axis],
+            );
             ca.total_cmp(&cb).then(a.cmp(&b))
         });
         ids

@@ -90,7 +90,9 @@ impl Bvh2 {
                     }
                     if let Some(pb) = prim_bounds {
                         let p = self.prim_indices[slot] as usize;
-                        let b = pb.get(p).ok_or_else(|| format!("primitive {p} out of range"))?;
+                        let b = pb
+                            .get(p)
+                            .ok_or_else(|| format!("primitive {p} out of range"))?;
                         if !n.bounds.contains(b) {
                             return Err(format!("leaf {i} box does not hold primitive {p}"));
                         }

@@ -56,9 +56,8 @@ impl BruteForce {
     /// True when anything lies along `ray` within `[tmin, tmax]`.
     pub fn occluded(&self, ray: &Ray) -> bool {
         ray.is_valid()
-            && self
-                .tris
-                .iter()
-                .any(|tri| intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, tri).is_some())
+            && self.tris.iter().any(|tri| {
+                intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, tri).is_some()
+            })
     }
 }

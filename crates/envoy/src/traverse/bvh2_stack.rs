@@ -11,7 +11,6 @@ use crate::build::MAX_DEPTH;
 use crate::bvh::Bvh2Node;
 use envoy_math::{Aabb, Vec3, gamma};
 
-
 /// Scale for a box's exit distance that makes the slab test conservative under rounding
 /// (Ize, "Robust BVH Ray Traversal", JCGT 2013; pbrt-v4 `Bounds3::IntersectP`).
 const EXIT_SCALE: f32 = 1.0 + 2.0 * gamma(3);
@@ -59,7 +58,10 @@ impl BoxRay {
             .max((ny - o.y) * i.y)
             .max((nz - o.z) * i.z)
             .max(tmin);
-        let far = (((fx - o.x) * i.x).min((fy - o.y) * i.y).min((fz - o.z) * i.z) * EXIT_SCALE)
+        let far = (((fx - o.x) * i.x)
+            .min((fy - o.y) * i.y)
+            .min((fz - o.z) * i.z)
+            * EXIT_SCALE)
             .min(tmax);
         if near <= far { near } else { f32::INFINITY }
     }
@@ -158,8 +160,14 @@ mod tests {
             }
         }
         // Parallel and outside the slab: a miss.
-        assert_eq!(entry(&b, Vec3::new(1.5, 0.5, -1.0), d, 0.0, f32::INFINITY), f32::INFINITY);
-        assert_eq!(entry(&b, Vec3::new(-0.5, 0.5, -1.0), d, 0.0, f32::INFINITY), f32::INFINITY);
+        assert_eq!(
+            entry(&b, Vec3::new(1.5, 0.5, -1.0), d, 0.0, f32::INFINITY),
+            f32::INFINITY
+        );
+        assert_eq!(
+            entry(&b, Vec3::new(-0.5, 0.5, -1.0), d, 0.0, f32::INFINITY),
+            f32::INFINITY
+        );
     }
 
     #[test]

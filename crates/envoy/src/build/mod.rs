@@ -7,11 +7,19 @@
 //! | name  | module   | algorithm |
 //! |-------|----------|-----------|
 //! | `sah` | [`sah`]  | reference top-down full-sweep SAH, serial |
+//! | `lbvh` | [`lbvh`] | Karras 2012 parallel linear BVH (Morton codes, radix sort, radix tree), SAH leaf collapse |
 
+pub mod lbvh;
+pub mod morton;
+pub mod radix_sort;
 pub mod sah;
 
+pub use lbvh::LbvhTimings;
+pub use morton::MortonBits;
+
 use crate::bvh::{Bvh2, SahCost};
-use envoy_math::{Aabb, Vec3};
+use envoy_math::Aabb;
+use rayon::prelude::*;
 use std::fmt;
 use std::str::FromStr;
 
@@ -21,11 +29,13 @@ pub enum Builder {
     /// Reference recursive top-down SAH with a full sweep over sorted centroids ([`sah`]).
     #[default]
     Sah,
+    /// Parallel linear BVH after Karras 2012, with SAH leaf collapse ([`lbvh`]).
+    Lbvh,
 }
 
 impl Builder {
     /// Every builder, in the order the CLI lists them.
-    pub const ALL: &'static [Builder] = &[Builder::Sah];
+    pub const ALL: &'static [Builder] = &[Builder::Sah, Builder::Lbvh];
 
     /// The builder used when none is named: the best one available.
     pub const fn best() -> Builder {
@@ -36,6 +46,7 @@ impl Builder {
     pub const fn name(self) -> &'static str {
         match self {
             Builder::Sah => "sah",
+            Builder::Lbvh => "lbvh",
         }
     }
 }
@@ -74,10 +85,16 @@ pub struct BuildOptions {
     pub max_depth: u32,
     /// SAH constants used to decide splits and leaves.
     pub sah: SahCost,
+    /// Morton code length for the LBVH builder.
+    pub morton_bits: MortonBits,
 }
 
-/// The deepest tree any builder makes; traversal stacks are sized by it.
+/// The deepest `max_depth` a top-down builder accepts.
 pub const MAX_DEPTH: u32 = 64;
+
+/// The deepest tree any builder makes (in nodes, root = 1); traversal stacks are sized by it.
+/// The LBVH's depth is bounded by its key length plus the 32-bit index tie-break (≤ 97).
+pub const MAX_TREE_DEPTH: u32 = 128;
 
 impl Default for BuildOptions {
     fn default() -> Self {
@@ -86,11 +103,21 @@ impl Default for BuildOptions {
             max_leaf_size: 8,
             max_depth: MAX_DEPTH,
             sah: SahCost::default(),
+            morton_bits: MortonBits::default(),
         }
     }
 }
 
 impl BuildOptions {
+    /// The options with out-of-range limits brought into range.
+    fn clamped(&self) -> Self {
+        Self {
+            max_leaf_size: self.max_leaf_size.max(1),
+            max_depth: self.max_depth.clamp(1, MAX_DEPTH),
+            ..*self
+        }
+    }
+
     /// Default options with the given builder.
     pub fn with_builder(builder: Builder) -> Self {
         Self {
@@ -100,30 +127,35 @@ impl BuildOptions {
     }
 }
 
-/// The primitives a builder works on: boxes and centres of those with finite, non-empty bounds.
-pub(crate) struct BuildPrims {
-    /// Ids (indices into the caller's box array) of the primitives kept.
+/// The primitives a builder works on: the ids of those with finite, non-empty bounds.
+pub(crate) struct BuildPrims<'a> {
+    /// Ids (indices into `boxes`) of the primitives kept, ascending.
     pub ids: Vec<u32>,
     /// Box per primitive id (indexed by id, including the ones left out).
-    pub boxes: Vec<Aabb>,
-    /// Box centre per primitive id.
-    pub centers: Vec<Vec3>,
+    pub boxes: &'a [Aabb],
 }
 
-impl BuildPrims {
-    fn new(boxes: &[Aabb]) -> Self {
+impl<'a> BuildPrims<'a> {
+    fn new(boxes: &'a [Aabb]) -> Self {
         let ids = (0..boxes.len() as u32)
+            .into_par_iter()
             .filter(|&i| {
                 let b = &boxes[i as usize];
                 b.is_valid() && b.is_finite()
             })
             .collect();
-        Self {
-            ids,
-            boxes: boxes.to_vec(),
-            centers: boxes.iter().map(|b| b.center()).collect(),
-        }
+        Self { ids, boxes }
     }
+}
+
+/// Builds an LBVH like [`build_bvh2`] with [`Builder::Lbvh`], also returning the time spent in
+/// each phase (for the build benchmark's breakdown).
+pub fn build_lbvh_timed(boxes: &[Aabb], options: &BuildOptions) -> (Bvh2, LbvhTimings) {
+    let prims = BuildPrims::new(boxes);
+    if prims.ids.is_empty() {
+        return (Bvh2::empty(), LbvhTimings::default());
+    }
+    lbvh::build_timed(prims, &options.clamped())
 }
 
 /// Builds a BVH2 over primitives given by their boxes (`boxes[i]` is primitive `i`).
@@ -132,13 +164,10 @@ pub fn build_bvh2(boxes: &[Aabb], options: &BuildOptions) -> Bvh2 {
     if prims.ids.is_empty() {
         return Bvh2::empty();
     }
-    let options = BuildOptions {
-        max_leaf_size: options.max_leaf_size.max(1),
-        max_depth: options.max_depth.clamp(1, MAX_DEPTH),
-        ..*options
-    };
+    let options = options.clamped();
     match options.builder {
         Builder::Sah => sah::build(prims, &options),
+        Builder::Lbvh => lbvh::build(prims, &options),
     }
 }
 
@@ -152,6 +181,6 @@ mod tests {
             assert_eq!(b.name().parse::<Builder>().unwrap(), b);
         }
         let err = "nope".parse::<Builder>().unwrap_err();
-        assert!(err.to_string().contains("available: sah"));
+        assert!(err.to_string().contains("available: sah, lbvh"));
     }
 }

@@ -19,25 +19,23 @@
 
 use super::{BuildOptions, BuildPrims};
 use crate::bvh::{Bvh2, Bvh2Node};
-use envoy_math::Aabb;
+use envoy_math::{Aabb, Vec3};
 
 /// Builds the tree (the caller has removed invalid primitives and clamped the options).
 pub(crate) fn build(prims: BuildPrims, options: &BuildOptions) -> Bvh2 {
     let n = prims.ids.len();
+    let centers: Vec<Vec3> = prims.boxes.iter().map(|b| b.center()).collect();
     let order = [0, 1, 2].map(|axis| {
         let mut ids = prims.ids.clone();
         // Ties broken by id, so the tree does not depend on the sort's internals.
         ids.sort_unstable_by(|&a, &b| {
-            let (ca, cb) = (
-                prims.centers[a as usize][axis],
-                prims.centers[b as usize][axis],
-            );
+            let (ca, cb) = (centers[a as usize][axis], centers[b as usize][axis]);
             ca.total_cmp(&cb).then(a.cmp(&b))
         });
         ids
     });
     let mut sweep = Sweep {
-        boxes: &prims.boxes,
+        boxes: prims.boxes,
         options,
         order,
         scratch: vec![0; n],

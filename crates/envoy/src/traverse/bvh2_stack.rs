@@ -7,7 +7,7 @@
 
 use super::{Counters, LeafQuery};
 use crate::Ray;
-use crate::build::MAX_DEPTH;
+use crate::build::MAX_TREE_DEPTH;
 use crate::bvh::Bvh2Node;
 use envoy_math::{Aabb, Vec3, gamma};
 
@@ -68,7 +68,7 @@ impl BoxRay {
 }
 
 /// Walks `nodes` with `ray`, calling `query.leaf` for each leaf the ray reaches. The ray must
-/// be valid ([`Ray::is_valid`]) and the tree no deeper than [`MAX_DEPTH`].
+/// be valid ([`Ray::is_valid`]) and the tree no deeper than [`MAX_TREE_DEPTH`].
 #[inline(always)]
 pub(crate) fn traverse_bvh2<Q: LeafQuery, C: Counters>(
     nodes: &[Bvh2Node],
@@ -85,7 +85,7 @@ pub(crate) fn traverse_bvh2<Q: LeafQuery, C: Counters>(
         return;
     }
 
-    let mut stack = [(0u32, 0f32); MAX_DEPTH as usize];
+    let mut stack = [(0u32, 0f32); MAX_TREE_DEPTH as usize];
     let mut sp = 0usize;
     let mut node = root;
     loop {
@@ -106,7 +106,7 @@ pub(crate) fn traverse_bvh2<Q: LeafQuery, C: Counters>(
             }
             if t_near != f32::INFINITY {
                 if t_far != f32::INFINITY {
-                    // Depth ≤ MAX_DEPTH means at most MAX_DEPTH − 1 entries are ever pending.
+                    // Depth ≤ MAX_TREE_DEPTH means at most MAX_TREE_DEPTH − 1 entries are pending.
                     stack[sp] = (far, t_far);
                     sp += 1;
                 }

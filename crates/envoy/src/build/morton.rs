@@ -1,0 +1,129 @@
+//! Morton codes (Z-order curve keys) of primitive centres, for the LBVH builder.
+//!
+//! A centre is quantised to a `2^k` grid over the bounds of all centres and the bits of its
+//! three grid coordinates are interleaved (`… z1 y1 x1 z0 y0 x0`), so sorting by the code orders
+//! primitives along a Z-shaped space-filling curve: nearby codes are nearby in space (Morton
+//! 1966; used for BVHs by Lauterbach et al. 2009 and Karras 2012).
+
+use envoy_math::{Aabb, Vec3};
+use rayon::prelude::*;
+
+/// How many bits a Morton code has.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum MortonBits {
+    /// 30-bit codes, 10 bits per axis (a 1024³ grid): fewest sort passes.
+    #[default]
+    Bits30,
+    /// 63-bit codes, 21 bits per axis: for very large or very unevenly spread scenes.
+    Bits63,
+}
+
+impl MortonBits {
+    /// Significant bits in a code.
+    pub const fn total_bits(self) -> u32 {
+        match self {
+            MortonBits::Bits30 => 30,
+            MortonBits::Bits63 => 63,
+        }
+    }
+    /// Bits per axis.
+    pub const fn bits_per_axis(self) -> u32 {
+        self.total_bits() / 3
+    }
+}
+
+/// Spreads the low 10 bits of `v` so that two zero bits separate each (`abc` → `a00b00c`).
+#[inline]
+pub fn spread_bits_10(v: u32) -> u32 {
+    let mut x = v & 0x3ff;
+    x = (x | (x << 16)) & 0x0300_00ff;
+    x = (x | (x << 8)) & 0x0300_f00f;
+    x = (x | (x << 4)) & 0x030c_30c3;
+    x = (x | (x << 2)) & 0x0924_9249;
+    x
+}
+
+/// Spreads the low 21 bits of `v` so that two zero bits separate each.
+#[inline]
+pub fn spread_bits_21(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | (x << 32)) & 0x001f_0000_0000_ffff;
+    x = (x | (x << 16)) & 0x001f_0000_ff00_00ff;
+    x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
+    x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
+    x = (x | (x << 2)) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// The Morton code of a point already mapped to the unit cube (coordinates clamped to [0, 1]).
+#[inline]
+pub fn morton_code(unit: Vec3, bits: MortonBits) -> u64 {
+    let scale = ((1u64 << bits.bits_per_axis()) - 1) as f32;
+    let q = |c: f32| (c.clamp(0.0, 1.0) * scale) as u64;
+    let (x, y, z) = (q(unit.x), q(unit.y), q(unit.z));
+    match bits {
+        MortonBits::Bits30 => {
+            (spread_bits_10(x as u32)
+                | (spread_bits_10(y as u32) << 1)
+                | (spread_bits_10(z as u32) << 2)) as u64
+        }
+        MortonBits::Bits63 => {
+            spread_bits_21(x) | (spread_bits_21(y) << 1) | (spread_bits_21(z) << 2)
+        }
+    }
+}
+
+/// Bounds of the centres of the boxes named by `ids`, in parallel.
+pub fn centroid_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
+    ids.par_chunks(1 << 14)
+        .map(|c| {
+            c.iter().fold(Aabb::EMPTY, |b, &i| {
+                b.grow_point(boxes[i as usize].center())
+            })
+        })
+        .reduce(|| Aabb::EMPTY, Aabb::union)
+}
+
+/// The Morton code of each primitive in `ids` (box centres quantised over `bounds`), in parallel.
+pub fn morton_codes(boxes: &[Aabb], ids: &[u32], bounds: &Aabb, bits: MortonBits) -> Vec<u64> {
+    let e = bounds.extent();
+    // A flat axis (all centres in a plane) maps to 0 rather than dividing by zero.
+    let inv = |x: f32| if x > 0.0 { 1.0 / x } else { 0.0 };
+    let inv_extent = Vec3::new(inv(e.x), inv(e.y), inv(e.z));
+    let min = bounds.min;
+    ids.par_iter()
+        .with_min_len(1 << 12)
+        .map(|&i| {
+            let c = boxes[i as usize].center();
+            morton_code((c - min).mul_elem(inv_extent), bits)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spreading_interleaves() {
+        assert_eq!(spread_bits_10(0b111), 0b1001001);
+        assert_eq!(spread_bits_10(0x3ff), 0x0924_9249);
+        assert_eq!(spread_bits_21(0b11), 0b1001);
+        assert_eq!(spread_bits_21(0x1f_ffff), 0x1249_2492_4924_9249);
+    }
+
+    #[test]
+    fn codes_follow_the_z_curve() {
+        for bits in [MortonBits::Bits30, MortonBits::Bits63] {
+            assert_eq!(morton_code(Vec3::ZERO, bits), 0);
+            let all = morton_code(Vec3::ONE, bits);
+            assert_eq!(all, (1u64 << bits.total_bits()) - 1);
+            // x is the lowest bit of each triple, z the highest.
+            let x = morton_code(Vec3::new(1.0, 0.0, 0.0), bits);
+            let z = morton_code(Vec3::new(0.0, 0.0, 1.0), bits);
+            assert_eq!(x << 2, z);
+            // NaN and out-of-range inputs clamp instead of overflowing.
+            let _ = morton_code(Vec3::new(f32::NAN, -5.0, 7.0), bits);
+        }
+    }
+}

@@ -99,52 +99,59 @@ pub(crate) fn build_timed(prims: BuildPrims<'_>, options: &BuildOptions) -> (Bvh
     )
 }
 
+/// One internal node of the radix tree.
+#[derive(Clone, Copy, Debug)]
+struct RadixNode {
+    /// Children (with [`LEAF_BIT`] for leaves).
+    children: [u32; 2],
+    /// First and last sorted position covered.
+    range: [u32; 2],
+}
+
 /// The binary radix tree over `n` sorted keys: `n − 1` internal nodes, root at 0.
 struct RadixTree {
-    /// Children of internal node `i` (with [`LEAF_BIT`] for leaves).
-    children: Vec<[u32; 2]>,
-    /// First and last sorted position covered by internal node `i`.
-    ranges: Vec<[u32; 2]>,
-    /// Parent of each internal node (the root's is unused).
-    internal_parent: Vec<AtomicU32>,
-    /// Parent of each leaf.
-    leaf_parent: Vec<AtomicU32>,
+    nodes: Vec<RadixNode>,
+    /// Parent of each internal node `i` at `i`, of each leaf `k` at `n − 1 + k` (the root's
+    /// entry is unused).
+    parents: Vec<AtomicU32>,
 }
 
 impl RadixTree {
     fn new(keys: &[u64]) -> Self {
         use rayon::prelude::*;
         let n = keys.len();
-        let internal_parent: Vec<AtomicU32> = (0..n - 1).map(|_| AtomicU32::new(0)).collect();
-        let leaf_parent: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(0)).collect();
-        let (children, ranges): (Vec<[u32; 2]>, Vec<[u32; 2]>) = (0..n - 1)
+        let parents: Vec<AtomicU32> = (0..2 * n - 1).map(|_| AtomicU32::new(0)).collect();
+        let nodes = (0..n - 1)
             .into_par_iter()
             .with_min_len(1 << 10)
             .map(|i| {
-                let (children, range) = Self::node(keys, i);
-                for &c in &children {
-                    let parents = if c & LEAF_BIT != 0 {
-                        &leaf_parent[(c & !LEAF_BIT) as usize]
+                let node = Self::node(keys, i);
+                for c in node.children {
+                    let slot = if c & LEAF_BIT != 0 {
+                        n - 1 + (c & !LEAF_BIT) as usize
                     } else {
-                        &internal_parent[c as usize]
+                        c as usize
                     };
                     // Every node has exactly one parent, so each slot is stored once.
-                    parents.store(i as u32, Ordering::Relaxed);
+                    parents[slot].store(i as u32, Ordering::Relaxed);
                 }
-                (children, range)
+                node
             })
-            .unzip();
-        Self {
-            children,
-            ranges,
-            internal_parent,
-            leaf_parent,
-        }
+            .collect();
+        Self { nodes, parents }
+    }
+
+    fn leaf_parent(&self, leaf: usize) -> usize {
+        self.parents[self.nodes.len() + leaf].load(Ordering::Relaxed) as usize
+    }
+
+    fn internal_parent(&self, node: usize) -> usize {
+        self.parents[node].load(Ordering::Relaxed) as usize
     }
 
     /// Karras's per-node step: the children and key range of internal node `i`.
     #[inline]
-    fn node(keys: &[u64], i: usize) -> ([u32; 2], [u32; 2]) {
+    fn node(keys: &[u64], i: usize) -> RadixNode {
         let n = keys.len() as i64;
         let ii = i as i64;
         let delta = |j: i64| -> i32 {
@@ -201,34 +208,39 @@ impl RadixTree {
         } else {
             (gamma + 1) as u32
         };
-        ([left, right], [lo as u32, hi as u32])
+        RadixNode {
+            children: [left, right],
+            range: [lo as u32, hi as u32],
+        }
     }
+}
+
+/// What the bottom-up pass records for one internal node, in one 48-byte record so that the
+/// walk touches one cache line per node.
+#[derive(Default)]
+#[repr(C, align(16))]
+struct NodeState {
+    /// The box as six `f32` bit patterns (min xyz, max xyz).
+    bounds: [AtomicU32; 6],
+    /// SAH cost of the subtree (in un-normalised half-area units), as `f32` bits.
+    cost: AtomicU32,
+    /// Nodes this subtree takes in the flat layout; 1 when it collapses into a leaf.
+    size: AtomicU32,
+    /// Arrivals so far (0, 1, 2) of the node's children in the bottom-up walk.
+    visits: AtomicU32,
 }
 
 /// Per internal node: box, SAH cost and emitted size, filled in by the bottom-up pass.
 struct SubtreeInfo {
-    /// Arrivals so far (0, 1, 2) of the node's children in the bottom-up walk.
-    visits: Vec<AtomicU32>,
-    /// The box as six `f32` bit patterns (min xyz, max xyz).
-    bounds: Vec<[AtomicU32; 6]>,
-    /// SAH cost of the subtree (in un-normalised half-area units), as `f32` bits.
-    cost: Vec<AtomicU32>,
-    /// Nodes this subtree takes in the flat layout; 1 when it collapses into a leaf.
-    size: Vec<AtomicU32>,
+    states: Vec<NodeState>,
 }
 
 impl SubtreeInfo {
     fn compute(tree: &RadixTree, boxes: &[Aabb], ids: &[u32], options: &BuildOptions) -> Self {
         use rayon::prelude::*;
-        let m = tree.children.len();
-        let new_atomics = || (0..m).map(|_| AtomicU32::new(0)).collect::<Vec<_>>();
+        let m = tree.nodes.len();
         let info = Self {
-            visits: new_atomics(),
-            bounds: (0..m)
-                .map(|_| std::array::from_fn(|_| AtomicU32::new(0)))
-                .collect(),
-            cost: new_atomics(),
-            size: new_atomics(),
+            states: (0..m).map(|_| NodeState::default()).collect(),
         };
         let sah = options.sah;
         let max_leaf = options.max_leaf_size;
@@ -236,20 +248,22 @@ impl SubtreeInfo {
             .into_par_iter()
             .with_min_len(1 << 10)
             .for_each(|leaf| {
-                let mut node = tree.leaf_parent[leaf].load(Ordering::Relaxed) as usize;
+                let mut node = tree.leaf_parent(leaf);
                 loop {
                     // The first child to arrive stops; the second finds both children done.
                     // AcqRel: the first child's results (written before its increment) are
                     // visible to the second after its increment.
-                    if info.visits[node].fetch_add(1, Ordering::AcqRel) == 0 {
+                    if info.states[node].visits.fetch_add(1, Ordering::AcqRel) == 0 {
                         return;
                     }
-                    let [l, r] = tree.children[node];
+                    let RadixNode {
+                        children: [l, r],
+                        range: [lo, hi],
+                    } = tree.nodes[node];
                     let (bl, cl, sl) = info.child(l, boxes, ids, sah.intersection);
                     let (br, cr, sr) = info.child(r, boxes, ids, sah.intersection);
                     let b = bl.union(br);
                     let area = b.half_area();
-                    let [lo, hi] = tree.ranges[node];
                     let count = hi - lo + 1;
                     let split_cost = sah.traversal * area + cl + cr;
                     let leaf_cost = sah.intersection * area * count as f32;
@@ -262,23 +276,25 @@ impl SubtreeInfo {
                     if node == 0 {
                         return;
                     }
-                    node = tree.internal_parent[node].load(Ordering::Relaxed) as usize;
+                    node = tree.internal_parent(node);
                 }
             });
         info
     }
 
     fn store(&self, node: usize, b: &Aabb, cost: f32, size: u32) {
+        let s = &self.states[node];
         let vals = [b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z];
-        for (slot, v) in self.bounds[node].iter().zip(vals) {
+        for (slot, v) in s.bounds.iter().zip(vals) {
             slot.store(v.to_bits(), Ordering::Relaxed);
         }
-        self.cost[node].store(cost.to_bits(), Ordering::Relaxed);
-        self.size[node].store(size, Ordering::Relaxed);
+        s.cost.store(cost.to_bits(), Ordering::Relaxed);
+        s.size.store(size, Ordering::Relaxed);
     }
 
     fn bounds_of(&self, node: usize) -> Aabb {
-        let v = self.bounds[node]
+        let v = self.states[node]
+            .bounds
             .each_ref()
             .map(|a| f32::from_bits(a.load(Ordering::Relaxed)));
         Aabb::new(Vec3::new(v[0], v[1], v[2]), Vec3::new(v[3], v[4], v[5]))
@@ -288,7 +304,7 @@ impl SubtreeInfo {
         if child & LEAF_BIT != 0 {
             1
         } else {
-            self.size[child as usize].load(Ordering::Relaxed)
+            self.states[child as usize].size.load(Ordering::Relaxed)
         }
     }
 
@@ -300,10 +316,11 @@ impl SubtreeInfo {
             (b, c_isect * b.half_area(), 1)
         } else {
             let i = c as usize;
+            let s = &self.states[i];
             (
                 self.bounds_of(i),
-                f32::from_bits(self.cost[i].load(Ordering::Relaxed)),
-                self.size[i].load(Ordering::Relaxed),
+                f32::from_bits(s.cost.load(Ordering::Relaxed)),
+                s.size.load(Ordering::Relaxed),
             )
         }
     }
@@ -343,7 +360,7 @@ impl Emit<'_> {
         }
         let b = self.info.bounds_of(c as usize);
         if self.info.size_of(c) == 1 {
-            let [lo, hi] = self.tree.ranges[c as usize];
+            let [lo, hi] = self.tree.nodes[c as usize].range;
             Bvh2Node::leaf(b, lo, hi - lo + 1)
         } else {
             Bvh2Node::internal(b, first)
@@ -352,7 +369,7 @@ impl Emit<'_> {
 
     /// Fills `region` (starting at flat index `base`) with internal node `node`'s descendants.
     fn descendants(&self, node: u32, region: &mut [Bvh2Node], base: u32) {
-        let [l, r] = self.tree.children[node as usize];
+        let [l, r] = self.tree.nodes[node as usize].children;
         let parallel = region.len() >= PARALLEL_EMIT;
         let (size_l, size_r) = (self.info.size_of(l), self.info.size_of(r));
         let (pair, rest) = region.split_at_mut(2);
@@ -401,13 +418,13 @@ mod tests {
         let mut internal_seen = vec![false; n - 1];
         while let Some(i) = stack.pop() {
             assert!(!std::mem::replace(&mut internal_seen[i as usize], true));
-            let [lo, hi] = t.ranges[i as usize];
-            let [l, r] = t.children[i as usize];
+            let [lo, hi] = t.nodes[i as usize].range;
+            let [l, r] = t.nodes[i as usize].children;
             let range_of = |c: u32| {
                 if c & LEAF_BIT != 0 {
                     [c & !LEAF_BIT; 2]
                 } else {
-                    t.ranges[c as usize]
+                    t.nodes[c as usize].range
                 }
             };
             let (rl, rr) = (range_of(l), range_of(r));
@@ -417,12 +434,9 @@ mod tests {
             for c in [l, r] {
                 if c & LEAF_BIT != 0 {
                     seen[(c & !LEAF_BIT) as usize] += 1;
-                    assert_eq!(
-                        t.leaf_parent[(c & !LEAF_BIT) as usize].load(Ordering::Relaxed),
-                        i
-                    );
+                    assert_eq!(t.leaf_parent((c & !LEAF_BIT) as usize), i as usize);
                 } else {
-                    assert_eq!(t.internal_parent[c as usize].load(Ordering::Relaxed), i);
+                    assert_eq!(t.internal_parent(c as usize), i as usize);
                     stack.push(c);
                 }
             }

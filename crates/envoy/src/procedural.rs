@@ -159,13 +159,8 @@ pub fn demo_scene(detail: u32) -> TriangleMesh<'static> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn sphere_counts_and_closure() {
-        let m = sphere(501, 1000);
-        assert_eq!(m.triangle_count(), 1_000_000);
-        let m = sphere(8, 12);
-        assert_eq!(m.triangle_count(), 2 * 12 * 7);
-        // Closed: every undirected edge is used by exactly two triangles.
+    /// Closed: every undirected edge is used by exactly two triangles.
+    fn assert_closed(m: &TriangleMesh<'_>) {
         let mut edges = std::collections::HashMap::new();
         for t in m.indices() {
             for k in 0..3 {
@@ -174,6 +169,15 @@ mod tests {
             }
         }
         assert!(edges.values().all(|&c| c == 2));
+    }
+
+    #[test]
+    fn sphere_counts_and_closure() {
+        let m = sphere(501, 1000);
+        assert_eq!(m.triangle_count(), 1_000_000);
+        let m = sphere(8, 12);
+        assert_eq!(m.triangle_count(), 2 * 12 * 7);
+        assert_closed(&m);
         let s = m.summary();
         assert_eq!(s.zero_area_triangles, 0);
         assert_eq!(s.unreferenced_vertices, 0);
@@ -185,14 +189,7 @@ mod tests {
         b.torus(Vec3::ZERO, 2.0, 0.5, 16, 8);
         let m = b.build();
         assert_eq!(m.triangle_count(), 2 * 16 * 8);
-        let mut edges = std::collections::HashMap::new();
-        for t in m.indices() {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
-            }
-        }
-        assert!(edges.values().all(|&c| c == 2));
+        assert_closed(&m);
     }
 
     #[test]

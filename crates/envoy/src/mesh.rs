@@ -161,6 +161,16 @@ impl<'a> TriangleMesh<'a> {
         }
     }
 
+    /// True when triangle `i` can be hit: all corners finite and a non-zero area (computed from
+    /// the stored corners, exactly as [`MeshSummary::zero_area_triangles`] counts). Builders and
+    /// the brute-force oracle leave the others out, so collinear corners are never reported as a
+    /// hit through rounding.
+    #[inline]
+    pub fn is_hittable(&self, i: usize) -> bool {
+        let [a, b, c] = self.triangle(i);
+        a.is_finite() && b.is_finite() && c.is_finite() && (b - a).cross(c - a) != Vec3::ZERO
+    }
+
     /// The mesh with its data copied into owned arrays.
     pub fn into_owned(self) -> TriangleMesh<'static> {
         TriangleMesh {

@@ -26,12 +26,19 @@ pub struct TriangleBvh {
 
 impl TriangleBvh {
     /// Builds a BVH over `mesh` with `options`, on the current rayon pool (call inside
-    /// [`rayon::ThreadPool::install`] to choose the thread count). Triangles with a NaN or
-    /// infinite vertex are left out: nothing hits them.
+    /// [`rayon::ThreadPool::install`] to choose the thread count). Triangles that cannot be hit
+    /// (a NaN or infinite vertex, or zero area: see [`TriangleMesh::is_hittable`]) are left out.
     pub fn build(mesh: &TriangleMesh<'_>, options: &BuildOptions) -> Self {
         let boxes: Vec<Aabb> = (0..mesh.triangle_count())
             .into_par_iter()
-            .map(|i| mesh.triangle_bounds(i))
+            .with_min_len(1 << 12)
+            .map(|i| {
+                if mesh.is_hittable(i) {
+                    mesh.triangle_bounds(i)
+                } else {
+                    Aabb::EMPTY
+                }
+            })
             .collect();
         let bvh = build_bvh2(&boxes, options);
         let tris = bvh
@@ -56,7 +63,7 @@ impl TriangleBvh {
         &self.options
     }
 
-    /// Triangles in the tree (those with non-finite vertices are not).
+    /// Triangles in the tree (those that cannot be hit are not).
     pub fn triangle_count(&self) -> usize {
         self.tris.len()
     }

@@ -13,15 +13,15 @@ pub struct BruteForce {
 }
 
 impl BruteForce {
-    /// Copies the mesh's triangles into a flat array. Triangles with a NaN or infinite vertex
-    /// are replaced by a degenerate one that nothing hits, as the BVH builders leave them out.
+    /// Copies the mesh's triangles into a flat array. Triangles that cannot be hit
+    /// ([`TriangleMesh::is_hittable`]) are replaced by a point that nothing hits, as the BVH
+    /// builders leave them out.
     pub fn new(mesh: &TriangleMesh<'_>) -> Self {
         Self {
-            tris: mesh
-                .triangles()
-                .map(|t| {
-                    if t.iter().all(|p| p.is_finite()) {
-                        t
+            tris: (0..mesh.triangle_count())
+                .map(|i| {
+                    if mesh.is_hittable(i) {
+                        mesh.triangle(i)
                     } else {
                         [Vec3::ZERO; 3]
                     }

@@ -69,8 +69,8 @@ pub fn intersect_pluecker(
         return None; // ray in the triangle's plane, or a degenerate triangle
     }
     let t = v0.dot(ng) / den;
-    // Written so that a NaN `t` fails.
-    if !(t >= tmin && t <= tmax) {
+    // Written so that a NaN `t` fails; an infinite `t` (overflow at huge coordinates) fails too.
+    if !(t >= tmin && t <= tmax && t.is_finite()) {
         return None;
     }
     let inv = 1.0 / uvw;

@@ -11,9 +11,11 @@ use crate::build::MAX_TREE_DEPTH;
 use crate::bvh::Bvh2Node;
 use envoy_math::{Aabb, Vec3, gamma};
 
-/// Scale for a box's exit distance that makes the slab test conservative under rounding
-/// (Ize, "Robust BVH Ray Traversal", JCGT 2013; pbrt-v4 `Bounds3::IntersectP`).
-const EXIT_SCALE: f32 = 1.0 + 2.0 * gamma(3);
+/// Relative widening of a box's slab interval that makes the test conservative under rounding
+/// (Ize, "Robust BVH Ray Traversal", JCGT 2013; pbrt-v4 `Bounds3::IntersectP` scales the exit
+/// distance by `1 + 2γ(3)`). Applied to magnitudes, so it widens negative distances too (rays
+/// with a negative `tmin`).
+const SLACK: f32 = 2.0 * gamma(3);
 
 /// A ray prepared for box tests: reciprocal direction and, per axis, which slab plane it
 /// meets first.
@@ -56,13 +58,13 @@ impl BoxRay {
         let i = self.inv_dir;
         let near = ((nx - o.x) * i.x)
             .max((ny - o.y) * i.y)
-            .max((nz - o.z) * i.z)
-            .max(tmin);
-        let far = (((fx - o.x) * i.x)
+            .max((nz - o.z) * i.z);
+        let far = ((fx - o.x) * i.x)
             .min((fy - o.y) * i.y)
-            .min((fz - o.z) * i.z)
-            * EXIT_SCALE)
-            .min(tmax);
+            .min((fz - o.z) * i.z);
+        // Scaling (not adding) keeps ±inf distances of parallel rays infinite.
+        let near = (near * (1.0 - SLACK.copysign(near))).max(tmin);
+        let far = (far * (1.0 + SLACK.copysign(far))).min(tmax);
         if near <= far { near } else { f32::INFINITY }
     }
 }
@@ -142,7 +144,7 @@ mod tests {
         let b = Aabb::new(Vec3::ZERO, Vec3::ONE);
         let o = Vec3::new(0.5, 0.5, -1.0);
         let d = Vec3::new(0.0, 0.0, 1.0);
-        assert_eq!(entry(&b, o, d, 0.0, f32::INFINITY), 1.0);
+        assert!((entry(&b, o, d, 0.0, f32::INFINITY) - 1.0).abs() < 1e-5);
         assert_eq!(entry(&b, o, -d, 0.0, f32::INFINITY), f32::INFINITY);
         assert_eq!(entry(&b, o, d, 0.0, 0.5), f32::INFINITY);
     }
@@ -156,7 +158,8 @@ mod tests {
             for dx in [0.0, -0.0] {
                 let o = Vec3::new(x, 0.5, -1.0);
                 let dd = Vec3::new(dx, 0.0, 1.0);
-                assert_eq!(entry(&b, o, dd, 0.0, f32::INFINITY), 1.0, "x={x} dx={dx}");
+                let t = entry(&b, o, dd, 0.0, f32::INFINITY);
+                assert!((t - 1.0).abs() < 1e-5, "x={x} dx={dx}: {t}");
             }
         }
         // Parallel and outside the slab: a miss.
@@ -168,6 +171,16 @@ mod tests {
             entry(&b, Vec3::new(-0.5, 0.5, -1.0), d, 0.0, f32::INFINITY),
             f32::INFINITY
         );
+    }
+
+    #[test]
+    fn negative_ranges_are_widened_too() {
+        // The box lies behind the origin; with tmin = -inf it must still be entered.
+        let b = Aabb::new(Vec3::new(0.0, 0.0, -3.0), Vec3::new(1.0, 1.0, -1.0));
+        let o = Vec3::new(0.5, 0.5, 0.0);
+        let d = Vec3::new(0.0, 0.0, 1.0);
+        assert!(entry(&b, o, d, f32::NEG_INFINITY, f32::INFINITY) <= -3.0);
+        assert_eq!(entry(&b, o, d, 0.0, f32::INFINITY), f32::INFINITY);
     }
 
     #[test]

@@ -1,0 +1,398 @@
+//! Helpers shared by the integration suites: the BVH-vs-brute-force comparison and tree checks.
+//!
+//! Each test file is its own crate and uses only part of this module.
+#![allow(dead_code)]
+
+use envoy::bvh::Bvh2;
+use envoy::intersect::{BruteForce, intersect_pluecker};
+use envoy::{Aabb, BuildOptions, Builder, Hit, Ray, TriangleBvh, TriangleMesh, Vec3};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Relative tolerance on `t` between the BVH and the oracle.
+pub const T_REL: f32 = 1e-5;
+
+/// `a ≈ b` within `T_REL` relative (exact equality also covers infinities).
+pub fn t_close(a: f32, b: f32) -> bool {
+    a == b || (a - b).abs() <= T_REL * a.abs().max(b.abs()) + f32::MIN_POSITIVE
+}
+
+/// Per-triangle boxes, as `validate` wants them.
+pub fn tri_boxes(mesh: &TriangleMesh<'_>) -> Vec<Aabb> {
+    (0..mesh.triangle_count())
+        .map(|i| mesh.triangle_bounds(i))
+        .collect()
+}
+
+/// Checks `hit` is a genuine hit of `ray` on triangle `hit.prim`: `t` in range, and the kernel
+/// run on that triangle alone agrees on `t`.
+pub fn check_real_hit(
+    mesh: &TriangleMesh<'_>,
+    ray: &Ray,
+    hit: &Hit,
+    what: &str,
+) -> Result<(), String> {
+    let prim = hit.prim as usize;
+    if prim >= mesh.triangle_count() {
+        return Err(format!(
+            "{what}: prim {prim} out of range in {hit:?} for {ray:?}"
+        ));
+    }
+    if !(hit.t >= ray.tmin && hit.t <= ray.tmax) {
+        return Err(format!(
+            "{what}: t outside [tmin, tmax]: {hit:?} for {ray:?}"
+        ));
+    }
+    let tri = mesh.triangle(prim);
+    match intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, &tri) {
+        Some(h) if t_close(h.t, hit.t) => Ok(()),
+        other => Err(format!(
+            "{what}: triangle {prim} {tri:?} is not hit at t={} by {ray:?} (kernel: {other:?})",
+            hit.t
+        )),
+    }
+}
+
+/// How many closest-hit disagreements were excused because the oracle's hit lies outside its
+/// triangle's box (see [`compare_closest`]).
+pub static OUTSIDE_BOX_EXCUSED: AtomicUsize = AtomicUsize::new(0);
+
+/// True when distance `t` along `ray` lies inside the slab interval of triangle `tri`'s
+/// bounding box, computed in f64 (no slack). The BVH only reaches a triangle through boxes that
+/// hold it, so it cannot be asked to find a kernel hit whose `t` is outside the box: that happens
+/// (a) for rays almost in the triangle's plane, where the kernel's `t` (plane distance over a
+/// tiny, cancelled `n·d`) can be far off while the edge tests still pass, and (b) where the
+/// kernel's edge tolerance accepts a point an ulp or so outside the triangle and so outside its
+/// box.
+pub fn t_in_triangle_box(ray: &Ray, tri: &[Vec3; 3], t: f32) -> bool {
+    let b = Aabb::from_points(tri.iter().copied());
+    let (mut near, mut far) = (f64::NEG_INFINITY, f64::INFINITY);
+    for axis in 0..3 {
+        let (o, d) = (ray.origin[axis] as f64, ray.dir[axis] as f64);
+        let (lo, hi) = (b.min[axis] as f64, b.max[axis] as f64);
+        if d == 0.0 {
+            if o < lo || o > hi {
+                return false;
+            }
+        } else {
+            let (t0, t1) = ((lo - o) / d, (hi - o) / d);
+            near = near.max(t0.min(t1));
+            far = far.min(t0.max(t1));
+        }
+    }
+    let t = t as f64;
+    near <= t && t <= far
+}
+
+/// Compares one closest-hit result of the BVH with the oracle's, per the suite's rules: same
+/// hit/miss, same `t` within `T_REL`, same `prim` unless tied (then both triangles really are hit
+/// at that `t`).
+///
+/// One exception, counted in [`OUTSIDE_BOX_EXCUSED`]: when they differ because the oracle's hit is
+/// outside its triangle's box (see [`t_in_triangle_box`]), the BVH's answer is accepted if it is
+/// a real kernel hit (or a miss) and no hit *inside its box* lies closer.
+pub fn compare_closest(
+    mesh: &TriangleMesh<'_>,
+    ray: &Ray,
+    got: Option<Hit>,
+    want: Option<Hit>,
+) -> Result<(), String> {
+    let strict = compare_closest_strict(mesh, ray, got, want);
+    if strict.is_ok() {
+        return strict;
+    }
+    let Some(w) = want else { return strict };
+    if t_in_triangle_box(ray, &mesh.triangle(w.prim as usize), w.t) {
+        return strict;
+    }
+    // The oracle's hit lies outside its triangle's box: find the closest one that does not.
+    let mut best_good: Option<f32> = None;
+    for i in 0..mesh.triangle_count() {
+        let tri = mesh.triangle(i);
+        if !tri.iter().all(|p| p.is_finite()) {
+            continue;
+        }
+        if let Some(h) = intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, &tri)
+            && t_in_triangle_box(ray, &tri, h.t)
+            && best_good.is_none_or(|b| h.t < b)
+        {
+            best_good = Some(h.t);
+        }
+    }
+    let ok = match (got, best_good) {
+        (None, None) => true,
+        (None, Some(_)) => false,
+        (Some(g), good) => {
+            check_real_hit(mesh, ray, &g, "BVH (hit outside box case)").is_ok()
+                && good.is_none_or(|b| g.t <= b || t_close(g.t, b))
+        }
+    };
+    if ok {
+        OUTSIDE_BOX_EXCUSED.fetch_add(1, Ordering::Relaxed);
+        if std::env::var_os("ENVOY_TEST_VERBOSE").is_some() {
+            eprintln!("excused: BVH {got:?}, brute {want:?} outside its box; ray {ray:?}");
+        }
+        Ok(())
+    } else {
+        strict.map_err(|e| format!("{e} (closest hit inside its box: t = {best_good:?})"))
+    }
+}
+
+fn compare_closest_strict(
+    mesh: &TriangleMesh<'_>,
+    ray: &Ray,
+    got: Option<Hit>,
+    want: Option<Hit>,
+) -> Result<(), String> {
+    match (got, want) {
+        (None, None) => Ok(()),
+        (Some(g), None) => Err(format!(
+            "BVH hit {g:?} (triangle {:?}), brute force missed; ray {ray:?}",
+            mesh.triangle(g.prim as usize)
+        )),
+        (None, Some(w)) => Err(format!(
+            "BVH missed, brute force hit {w:?} (triangle {:?}); ray {ray:?}",
+            mesh.triangle(w.prim as usize)
+        )),
+        (Some(g), Some(w)) => {
+            if !t_close(g.t, w.t) {
+                return Err(format!(
+                    "t differs: BVH {g:?} (triangle {:?}) vs brute {w:?} (triangle {:?}); ray {ray:?}",
+                    mesh.triangle(g.prim as usize),
+                    mesh.triangle(w.prim as usize)
+                ));
+            }
+            if g.prim != w.prim {
+                check_real_hit(mesh, ray, &g, "tie (BVH side)")?;
+                check_real_hit(mesh, ray, &w, "tie (brute side)")?;
+            } else if g != w {
+                return Err(format!(
+                    "same prim, different record: {g:?} vs {w:?}; ray {ray:?}"
+                ));
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Every check on one ray: closest hit vs the oracle, any-hit / occluded consistency, counted
+/// variants equal to the plain ones and counting work for hits.
+pub fn check_ray(
+    mesh: &TriangleMesh<'_>,
+    bvh: &TriangleBvh,
+    brute: &BruteForce,
+    ray: &Ray,
+) -> Result<(), String> {
+    let want = oracle(brute, ray)?;
+    check_ray_with(mesh, bvh, ray, want)
+}
+
+/// The oracle's closest hit, after checking its `occluded` agrees with it.
+pub fn oracle(brute: &BruteForce, ray: &Ray) -> Result<Option<Hit>, String> {
+    let want = brute.intersect(ray);
+    if brute.occluded(ray) != want.is_some() {
+        return Err(format!(
+            "brute occluded disagrees with brute intersect; {ray:?}"
+        ));
+    }
+    Ok(want)
+}
+
+/// [`check_ray`] with the oracle's answer `want` already computed.
+pub fn check_ray_with(
+    mesh: &TriangleMesh<'_>,
+    bvh: &TriangleBvh,
+    ray: &Ray,
+    want: Option<Hit>,
+) -> Result<(), String> {
+    let got = bvh.intersect(ray);
+    compare_closest(mesh, ray, got, want)?;
+    let any = bvh.intersect_any(ray);
+    if any.is_some() != got.is_some() {
+        return Err(format!("any-hit {any:?} vs closest {got:?}; ray {ray:?}"));
+    }
+    if bvh.occluded(ray) != any.is_some() {
+        return Err(format!("occluded disagrees with intersect_any; {ray:?}"));
+    }
+    if let Some(a) = any {
+        check_real_hit(mesh, ray, &a, "any-hit")?;
+        if let Some(g) = got
+            && a.t < g.t
+            && !t_close(a.t, g.t)
+        {
+            return Err(format!(
+                "any-hit {a:?} closer than closest {g:?}; ray {ray:?}"
+            ));
+        }
+    }
+    if let Some(g) = got {
+        check_real_hit(mesh, ray, &g, "closest")?;
+    }
+    let mut s = envoy::RayStats::default();
+    let counted = bvh.intersect_counted(ray, &mut s);
+    if counted != got {
+        return Err(format!(
+            "intersect_counted {counted:?} != intersect {got:?}; {ray:?}"
+        ));
+    }
+    let mut sa = envoy::RayStats::default();
+    let counted_any = bvh.intersect_any_counted(ray, &mut sa);
+    if counted_any != any {
+        return Err(format!(
+            "intersect_any_counted {counted_any:?} != {any:?}; {ray:?}"
+        ));
+    }
+    if s.rays != 1 || sa.rays != 1 {
+        return Err(format!("counted one ray, stats say {s:?} / {sa:?}"));
+    }
+    if got.is_some() && (s.nodes_visited == 0 || s.primitives_tested == 0) {
+        return Err(format!("hit but stats {s:?}; ray {ray:?}"));
+    }
+    if any.is_some() && (sa.nodes_visited == 0 || sa.primitives_tested == 0) {
+        return Err(format!("any-hit but stats {sa:?}; ray {ray:?}"));
+    }
+    Ok(())
+}
+
+/// Structural checks on a built tree: `validate` with the triangle boxes, exactly the finite
+/// triangles present once each, and the build limits respected.
+pub fn check_tree(
+    mesh: &TriangleMesh<'_>,
+    bvh: &TriangleBvh,
+    opts: &BuildOptions,
+) -> Result<(), String> {
+    let boxes = tri_boxes(mesh);
+    let tree: &Bvh2 = bvh.bvh();
+    tree.validate(Some(&boxes))
+        .map_err(|e| format!("validate failed with {opts:?}: {e}"))?;
+    let mut ids = tree.prim_indices.clone();
+    ids.sort_unstable();
+    let finite: Vec<u32> = (0..mesh.triangle_count())
+        .filter(|&i| mesh.is_hittable(i))
+        .map(|i| i as u32)
+        .collect();
+    if ids != finite {
+        return Err(format!(
+            "tree holds {} primitives, expected the {} hittable triangles exactly once (opts {opts:?})",
+            ids.len(),
+            finite.len()
+        ));
+    }
+    if bvh.triangle_count() != finite.len() {
+        return Err(format!(
+            "triangle_count() = {}, hittable triangles = {}",
+            bvh.triangle_count(),
+            finite.len()
+        ));
+    }
+    if bvh.options() != opts {
+        return Err("options() is not what the tree was built with".into());
+    }
+    let stats = bvh.stats();
+    if stats.primitives != finite.len() || stats.nodes != tree.nodes.len() {
+        return Err(format!("stats disagree with the tree: {stats:?}"));
+    }
+    if !finite.is_empty() {
+        let b = finite
+            .iter()
+            .fold(Aabb::EMPTY, |b, &i| b.union(boxes[i as usize]));
+        if !bvh.bounds().contains(&b) {
+            return Err(format!(
+                "bounds {:?} do not hold the triangles' {b:?}",
+                bvh.bounds()
+            ));
+        }
+    }
+    if opts.builder != Builder::Sah {
+        // Depth and leaf-size limits below are the top-down SAH builder's contract.
+        return Ok(());
+    }
+    let max_depth = opts.max_depth.clamp(1, envoy::build::MAX_DEPTH) as usize;
+    if tree.depth() > max_depth {
+        return Err(format!("depth {} > max_depth {max_depth}", tree.depth()));
+    }
+    if bvh.bounds() != tri_union(&boxes, &finite) {
+        return Err(format!("SAH root box {:?} is not tight", bvh.bounds()));
+    }
+    // Leaves above max_leaf_size only where the depth limit forced them.
+    let max_leaf = opts.max_leaf_size.max(1);
+    if !tree.is_empty() {
+        let mut stack = vec![(0u32, 1usize)];
+        while let Some((i, depth)) = stack.pop() {
+            let n = &tree.nodes[i as usize];
+            if n.is_leaf() {
+                if n.count > max_leaf && depth < max_depth {
+                    return Err(format!(
+                        "leaf {i} at depth {depth} holds {} > max_leaf_size {max_leaf}",
+                        n.count
+                    ));
+                }
+            } else {
+                stack.push((n.first, depth + 1));
+                stack.push((n.first + 1, depth + 1));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn tri_union(boxes: &[Aabb], ids: &[u32]) -> Aabb {
+    ids.iter()
+        .fold(Aabb::EMPTY, |b, &i| b.union(boxes[i as usize]))
+}
+
+/// The option sets every mesh is built with: for every builder, the defaults and a few
+/// extreme leaf sizes, depth limits and SAH constants.
+pub fn option_variants() -> Vec<BuildOptions> {
+    Builder::ALL
+        .iter()
+        .flat_map(|&b| option_variants_for(b))
+        .collect()
+}
+
+/// The option sets of [`option_variants`] for one builder.
+pub fn option_variants_for(builder: Builder) -> Vec<BuildOptions> {
+    let d = BuildOptions::with_builder(builder);
+    let mut cheap_trav = d;
+    cheap_trav.sah.traversal = 0.0;
+    let mut dear_trav = d;
+    dear_trav.sah.traversal = 20.0;
+    vec![
+        d,
+        BuildOptions {
+            max_leaf_size: 1,
+            ..d
+        },
+        BuildOptions {
+            max_leaf_size: 2,
+            ..d
+        },
+        BuildOptions {
+            max_leaf_size: 16,
+            ..d
+        },
+        BuildOptions { max_depth: 3, ..d },
+        BuildOptions { max_depth: 1, ..d },
+        BuildOptions {
+            max_leaf_size: 1,
+            max_depth: 3,
+            ..d
+        },
+        // Out-of-range values are clamped by the builder (0 → 1, > MAX_DEPTH → MAX_DEPTH).
+        BuildOptions {
+            max_leaf_size: 0,
+            max_depth: 0,
+            ..d
+        },
+        BuildOptions {
+            max_depth: 1000,
+            ..d
+        },
+        cheap_trav,
+        dear_trav,
+    ]
+}
+
+/// A point on triangle `tri` from barycentrics (as `Hit` defines them).
+pub fn bary_point(tri: &[Vec3; 3], u: f32, v: f32) -> Vec3 {
+    tri[0] * (1.0 - u - v) + tri[1] * u + tri[2] * v
+}

@@ -2,7 +2,7 @@
 
 use crate::build::{BuildOptions, build_bvh2};
 use crate::bvh::{Bvh2, BvhStats};
-use crate::intersect::intersect_pluecker;
+use crate::intersect::WatertightRay;
 use crate::traverse::{Counters, LeafQuery, RayStats, traverse_bvh2};
 use crate::{Hit, Ray, TriangleMesh};
 use envoy_math::{Aabb, Vec3};
@@ -171,7 +171,9 @@ impl TriangleBvh {
         let mut q = TriangleQuery::<ANY> {
             tris: &self.tris,
             ids: &self.bvh.prim_indices,
-            ray: *ray,
+            ray: WatertightRay::new(ray),
+            tmin: ray.tmin,
+            tmax: ray.tmax,
             hit: None,
         };
         traverse_bvh2(&self.bvh.nodes, ray, &mut q, counters);
@@ -183,8 +185,10 @@ impl TriangleBvh {
 struct TriangleQuery<'a, const ANY: bool> {
     tris: &'a [[Vec3; 3]],
     ids: &'a [u32],
-    /// The ray, its `tmax` shrunk to the closest hit so far.
-    ray: Ray,
+    ray: WatertightRay,
+    tmin: f32,
+    /// The far end of the ray, shrunk to the closest hit so far.
+    tmax: f32,
     hit: Option<Hit>,
 }
 
@@ -193,7 +197,7 @@ impl<const ANY: bool> LeafQuery for TriangleQuery<'_, ANY> {
 
     #[inline(always)]
     fn tmax(&self) -> f32 {
-        self.ray.tmax
+        self.tmax
     }
 
     #[inline(always)]
@@ -201,9 +205,8 @@ impl<const ANY: bool> LeafQuery for TriangleQuery<'_, ANY> {
         let range = first as usize..(first + count) as usize;
         let mut found = false;
         for (tri, &id) in self.tris[range.clone()].iter().zip(&self.ids[range]) {
-            let r = &self.ray;
-            if let Some(h) = intersect_pluecker(r.origin, r.dir, r.tmin, r.tmax, tri) {
-                self.ray.tmax = h.t;
+            if let Some(h) = self.ray.intersect(tri, self.tmin, self.tmax) {
+                self.tmax = h.t;
                 self.hit = Some(Hit {
                     t: h.t,
                     prim: id,

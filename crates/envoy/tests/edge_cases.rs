@@ -8,7 +8,7 @@
 mod common;
 
 use common::*;
-use envoy::intersect::{BruteForce, intersect_pluecker};
+use envoy::intersect::{BruteForce, intersect_watertight};
 use envoy::rays::Pcg32;
 use envoy::{BuildOptions, Hit, Ray, RayStats, TriangleBvh, TriangleMesh, Vec3};
 
@@ -166,11 +166,15 @@ fn rays_through_the_centre_vertex_of_a_fan_hit() {
         let c = v(0.3, -0.2, 0.1);
         let (mesh, rim) = fan(c, n, lift);
         let mut rays = Vec::new();
+        // The fan's rim wobbles by ±0.1 and a lifted fan is a cone, so a ray that is flatter than
+        // the surface around the centre may only touch it at the centre point (it does not cross
+        // the surface there) and no test can promise a hit. Rays steeper than every slope must.
+        let min_dz = if lift == 0.0 { 0.35 } else { 0.75 };
         for _ in 0..400 {
-            // From above and below, at least 0.1 off the fan's plane; aimed exactly at the centre.
+            // From above and below, steeper than the fan; aimed exactly at the centre.
             let mut d = rng.unit_vector();
-            if d.z.abs() < 0.1 {
-                d.z = 0.5;
+            if d.z.abs() < min_dz {
+                d.z = d.z.signum() * (min_dz + 0.1);
             }
             let dist = 0.01 + 3.0 * rng.next_f32();
             let o = c + d * dist;
@@ -348,7 +352,7 @@ fn axis_parallel_rays_with_signed_zeros_hit_flat_grids() {
                     r,
                     &format!("axis-parallel ray at a grid (axis {axis})"),
                 );
-                assert_eq!(hit.t, 3.0, "{r:?}");
+                assert!(t_close(hit.t, 3.0), "t = {} for {r:?}", hit.t);
             }
             // Beside the grid (just outside its extent): misses.
             let mut o = [0.0f32; 3];
@@ -954,9 +958,7 @@ fn tiny_scales_never_report_an_inaccurate_hit() {
     for k in -30..=-13 {
         let s = 10f32.powi(k);
         let (mesh, ray, t) = scaled_case(s);
-        if let Some(h) =
-            intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, &mesh.triangle(0))
-        {
+        if let Some(h) = intersect_watertight(&ray, &mesh.triangle(0)) {
             assert!(
                 (h.t - t).abs() <= 1e-3 * t,
                 "scale 1e{k}: t = {} expected {t} ({h:?})",

@@ -1,6 +1,6 @@
 //! The brute-force intersector: every ray against every triangle. The test oracle.
 
-use crate::intersect::intersect_pluecker;
+use crate::intersect::WatertightRay;
 use crate::{Hit, Ray, TriangleMesh};
 use envoy_math::Vec3;
 
@@ -35,10 +35,11 @@ impl BruteForce {
         if !ray.is_valid() {
             return None;
         }
+        let wr = WatertightRay::new(ray);
         let mut best: Option<Hit> = None;
         let mut tmax = ray.tmax;
         for (i, tri) in self.tris.iter().enumerate() {
-            if let Some(h) = intersect_pluecker(ray.origin, ray.dir, ray.tmin, tmax, tri) {
+            if let Some(h) = wr.intersect(tri, ray.tmin, tmax) {
                 if best.is_none_or(|b| h.t < b.t) {
                     tmax = h.t;
                     best = Some(Hit {
@@ -55,9 +56,12 @@ impl BruteForce {
 
     /// True when anything lies along `ray` within `[tmin, tmax]`.
     pub fn occluded(&self, ray: &Ray) -> bool {
-        ray.is_valid()
-            && self.tris.iter().any(|tri| {
-                intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, tri).is_some()
-            })
+        if !ray.is_valid() {
+            return false;
+        }
+        let wr = WatertightRay::new(ray);
+        self.tris
+            .iter()
+            .any(|tri| wr.intersect(tri, ray.tmin, ray.tmax).is_some())
     }
 }

@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 use envoy::bvh::Bvh2;
-use envoy::intersect::{BruteForce, intersect_pluecker};
+use envoy::intersect::{BruteForce, intersect_watertight};
 use envoy::{Aabb, BuildOptions, Builder, Hit, Ray, TriangleBvh, TriangleMesh, Vec3};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -43,7 +43,7 @@ pub fn check_real_hit(
         ));
     }
     let tri = mesh.triangle(prim);
-    match intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, &tri) {
+    match intersect_watertight(ray, &tri) {
         Some(h) if t_close(h.t, hit.t) => Ok(()),
         other => Err(format!(
             "{what}: triangle {prim} {tri:?} is not hit at t={} by {ray:?} (kernel: {other:?})",
@@ -111,7 +111,7 @@ pub fn compare_closest(
         if !tri.iter().all(|p| p.is_finite()) {
             continue;
         }
-        if let Some(h) = intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, &tri)
+        if let Some(h) = intersect_watertight(ray, &tri)
             && t_in_triangle_box(ray, &tri, h.t)
             && best_good.is_none_or(|b| h.t < b)
         {

@@ -142,10 +142,10 @@ fn seeds() -> Vec<Vec<u8>> {
     ] {
         if let Ok(entries) = std::fs::read_dir(root.join(dir)) {
             for e in entries.flatten() {
-                if let Ok(b) = std::fs::read(e.path()) {
-                    if b.len() <= 1 << 16 {
-                        out.push(b);
-                    }
+                if let Ok(b) = std::fs::read(e.path())
+                    && b.len() <= 1 << 16
+                {
+                    out.push(b);
                 }
             }
         }

@@ -15,15 +15,15 @@ pub(crate) fn decompress(raw: &[u8], compression: Compression) -> io::Result<Vec
             // When the (first) frame records its size, as the zstd tool's output does, decode
             // in one call straight into an exactly-sized buffer; if that fails (a lying size,
             // more frames, corruption) decode again by streaming, which reports the real error.
-            if let Ok(Some(n)) = zstd::zstd_safe::get_frame_content_size(raw) {
-                if n <= MAX_HINT {
-                    let mut out = Vec::with_capacity(n as usize);
-                    if zstd::bulk::Decompressor::new()?
-                        .decompress_to_buffer(raw, &mut out)
-                        .is_ok()
-                    {
-                        return Ok(out);
-                    }
+            if let Ok(Some(n)) = zstd::zstd_safe::get_frame_content_size(raw)
+                && n <= MAX_HINT
+            {
+                let mut out = Vec::with_capacity(n as usize);
+                if zstd::bulk::Decompressor::new()?
+                    .decompress_to_buffer(raw, &mut out)
+                    .is_ok()
+                {
+                    return Ok(out);
                 }
             }
             let hint = match zstd::zstd_safe::get_frame_content_size(raw) {

@@ -264,15 +264,15 @@ pub fn load_obj_bytes(bytes: &[u8]) -> Result<MeshData, ObjError> {
         }
     }
     let n = mesh.positions.len();
-    if let Some((index, line, face)) = max_abs {
-        if index as u64 > n as u64 {
-            return Err(ObjError::IndexOutOfRange {
-                line,
-                face,
-                index,
-                vertex_count: n,
-            });
-        }
+    if let Some((index, line, face)) = max_abs
+        && index as u64 > n as u64
+    {
+        return Err(ObjError::IndexOutOfRange {
+            line,
+            face,
+            index,
+            vertex_count: n,
+        });
     }
     if polygons > 0 {
         mesh.warnings.push(format!(

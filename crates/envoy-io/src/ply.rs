@@ -681,15 +681,15 @@ fn walk_record_bin<E: ByteOrder>(
                 else {
                     return Ok(false);
                 };
-                if let (Want::Indices(ii), Some(sink)) = (want, sink.as_deref_mut()) {
-                    if *ii == pi {
-                        sink.poly.clear();
-                        for o in (0..body.len()).step_by(item.size()) {
-                            let v = sink.check(record, int_at::<E>(item, body, o))?;
-                            sink.poly.push(v);
-                        }
-                        sink.emit();
+                if let (Want::Indices(ii), Some(sink)) = (want, sink.as_deref_mut())
+                    && *ii == pi
+                {
+                    sink.poly.clear();
+                    for o in (0..body.len()).step_by(item.size()) {
+                        let v = sink.check(record, int_at::<E>(item, body, o))?;
+                        sink.poly.push(v);
                     }
+                    sink.emit();
                 }
             }
         }
@@ -792,18 +792,17 @@ fn read_faces_bin<E: ByteOrder>(
     let want = Want::Indices(list_prop);
     let mut dummy = [0f32; 3];
     for f in 0..el.count {
-        if fast {
-            if let Some(c) = r.data.get(r.pos..r.pos + 13) {
-                if c[0] == 3 {
-                    let a = E::u32(arr(c, 1));
-                    let b = E::u32(arr(c, 5));
-                    let d = E::u32(arr(c, 9));
-                    if u64::from(a) < limit && u64::from(b) < limit && u64::from(d) < limit {
-                        sink.tris.push([a, b, d]);
-                        r.pos += 13;
-                        continue;
-                    }
-                }
+        if fast
+            && let Some(c) = r.data.get(r.pos..r.pos + 13)
+            && c[0] == 3
+        {
+            let a = E::u32(arr(c, 1));
+            let b = E::u32(arr(c, 5));
+            let d = E::u32(arr(c, 9));
+            if u64::from(a) < limit && u64::from(b) < limit && u64::from(d) < limit {
+                sink.tris.push([a, b, d]);
+                r.pos += 13;
+                continue;
             }
         }
         if !walk_record_bin::<E>(r, el, f, &want, &mut dummy, Some(sink))? {

@@ -15,7 +15,7 @@ fn check_record_type<T: bytemuck::Pod>(path: &Path) -> Result<usize, IoError> {
     let size = size_of::<T>();
     let reason = if size == 0 {
         "zero-sized record type".to_string()
-    } else if cfg!(target_endian = "big") && size % 4 != 0 {
+    } else if cfg!(target_endian = "big") && !size.is_multiple_of(4) {
         format!("{size}-byte record is not made of 4-byte words (needed on big-endian hosts)")
     } else {
         return Ok(size);

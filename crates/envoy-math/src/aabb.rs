@@ -42,9 +42,7 @@ impl Aabb {
 
     /// The smallest box holding every point of `points` (empty for none).
     pub fn from_points<I: IntoIterator<Item = Vec3>>(points: I) -> Self {
-        points
-            .into_iter()
-            .fold(Self::EMPTY, |b, p| b.grow_point(p))
+        points.into_iter().fold(Self::EMPTY, |b, p| b.grow_point(p))
     }
 
     /// This box grown to hold `p`.

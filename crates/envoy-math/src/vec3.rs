@@ -1,6 +1,6 @@
 //! [`Vec3<L>`]: a three-vector generic over its lane type.
 
-use crate::Lane;
+use crate::{Float, Lane};
 use core::ops::{Add, AddAssign, Div, Index, Mul, Neg, Sub, SubAssign};
 
 /// A three-component vector whose components are of lane type `L` (`f32` by default).
@@ -103,6 +103,42 @@ impl<L: Lane> Vec3<L> {
     #[inline(always)]
     pub fn scale(self, s: L) -> Self {
         Self::new(self.x * s, self.y * s, self.z * s)
+    }
+}
+
+impl<L: Float> Vec3<L> {
+    /// Every lane set to the scalar vector `v`.
+    #[inline(always)]
+    pub fn broadcast(v: Vec3<f32>) -> Self {
+        Self::new(L::splat(v.x), L::splat(v.y), L::splat(v.z))
+    }
+    /// Lane `i` as a scalar vector (panics when `i >= L::WIDTH`).
+    #[inline(always)]
+    pub fn lane(self, i: usize) -> Vec3<f32> {
+        Vec3::new(self.x.extract(i), self.y.extract(i), self.z.extract(i))
+    }
+    /// This vector with lane `i` set to `v` (panics when `i >= L::WIDTH`).
+    #[inline(always)]
+    pub fn replace_lane(self, i: usize, v: Vec3<f32>) -> Self {
+        Self::new(
+            self.x.replace(i, v.x),
+            self.y.replace(i, v.y),
+            self.z.replace(i, v.z),
+        )
+    }
+    /// Lane-wise `if m { a } else { b }`, per component.
+    #[inline(always)]
+    pub fn select(m: L::Mask, a: Self, b: Self) -> Self {
+        Self::new(
+            L::select(m, a.x, b.x),
+            L::select(m, a.y, b.y),
+            L::select(m, a.z, b.z),
+        )
+    }
+    /// Component-wise correctly rounded reciprocal.
+    #[inline(always)]
+    pub fn rcp(self) -> Self {
+        Self::new(self.x.rcp(), self.y.rcp(), self.z.rcp())
     }
 }
 

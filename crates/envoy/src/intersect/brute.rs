@@ -39,16 +39,16 @@ impl BruteForce {
         let mut best: Option<Hit> = None;
         let mut tmax = ray.tmax;
         for (i, tri) in self.tris.iter().enumerate() {
-            if let Some(h) = wr.intersect(tri, ray.tmin, tmax) {
-                if best.is_none_or(|b| h.t < b.t) {
-                    tmax = h.t;
-                    best = Some(Hit {
-                        t: h.t,
-                        prim: i as u32,
-                        u: h.u,
-                        v: h.v,
-                    });
-                }
+            if let Some(h) = wr.intersect(tri, ray.tmin, tmax)
+                && best.is_none_or(|b| h.t < b.t)
+            {
+                tmax = h.t;
+                best = Some(Hit {
+                    t: h.t,
+                    prim: i as u32,
+                    u: h.u,
+                    v: h.v,
+                });
             }
         }
         best

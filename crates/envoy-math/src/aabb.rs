@@ -15,6 +15,20 @@ pub struct Aabb {
     pub max: Vec3,
 }
 
+// SAFETY: `Aabb` is `repr(C)` with two `Vec3<f32>` fields (each `Pod`, 12 bytes, align 4): no
+// padding, and every bit pattern is a valid value.
+unsafe impl bytemuck::Zeroable for Aabb {}
+// SAFETY: as above.
+unsafe impl bytemuck::Pod for Aabb {}
+
+impl Aabb {
+    /// The six coordinates `[min.x, min.y, min.z, max.x, max.y, max.z]`, by reference.
+    #[inline(always)]
+    pub fn as_array(&self) -> &[f32; 6] {
+        bytemuck::cast_ref(self)
+    }
+}
+
 impl Default for Aabb {
     fn default() -> Self {
         Self::EMPTY

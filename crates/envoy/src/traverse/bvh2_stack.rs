@@ -23,22 +23,28 @@ const SLACK: f32 = 2.0 * gamma(3);
 pub(crate) struct BoxRay {
     origin: Vec3,
     inv_dir: Vec3,
-    /// Per axis: the direction is negative (`-0.0` counts as negative, so `1/-0 = -inf`).
-    negative: [bool; 3],
+    /// Per axis, the index into [`Aabb::as_array`] of the plane the ray meets first (`min` for
+    /// a positive direction, `max` for a negative one; `-0.0` counts as negative, `1/-0 = -inf`)
+    /// and of the plane it leaves by. Indexing instead of branching on the sign: for incoherent
+    /// rays those branches mispredict half the time.
+    near: [usize; 3],
+    far: [usize; 3],
 }
 
 impl BoxRay {
     #[inline(always)]
     pub(crate) fn new(ray: &Ray) -> Self {
         let inv_dir = ray.dir.recip();
+        let neg = [
+            inv_dir.x.is_sign_negative(),
+            inv_dir.y.is_sign_negative(),
+            inv_dir.z.is_sign_negative(),
+        ];
         Self {
             origin: ray.origin,
             inv_dir,
-            negative: [
-                inv_dir.x.is_sign_negative(),
-                inv_dir.y.is_sign_negative(),
-                inv_dir.z.is_sign_negative(),
-            ],
+            near: std::array::from_fn(|a| if neg[a] { a + 3 } else { a }),
+            far: std::array::from_fn(|a| if neg[a] { a } else { a + 3 }),
         }
     }
 
@@ -50,18 +56,15 @@ impl BoxRay {
     /// inside, which is right for a point on the boundary.
     #[inline(always)]
     pub(crate) fn entry(&self, b: &Aabb, tmin: f32, tmax: f32) -> f32 {
-        let pick = |neg: bool, lo: f32, hi: f32| if neg { (hi, lo) } else { (lo, hi) };
-        let (nx, fx) = pick(self.negative[0], b.min.x, b.max.x);
-        let (ny, fy) = pick(self.negative[1], b.min.y, b.max.y);
-        let (nz, fz) = pick(self.negative[2], b.min.z, b.max.z);
+        let c = b.as_array();
         let o = self.origin;
         let i = self.inv_dir;
-        let near = ((nx - o.x) * i.x)
-            .max((ny - o.y) * i.y)
-            .max((nz - o.z) * i.z);
-        let far = ((fx - o.x) * i.x)
-            .min((fy - o.y) * i.y)
-            .min((fz - o.z) * i.z);
+        let near = ((c[self.near[0]] - o.x) * i.x)
+            .max((c[self.near[1]] - o.y) * i.y)
+            .max((c[self.near[2]] - o.z) * i.z);
+        let far = ((c[self.far[0]] - o.x) * i.x)
+            .min((c[self.far[1]] - o.y) * i.y)
+            .min((c[self.far[2]] - o.z) * i.z);
         // Scaling (not adding) keeps ±inf distances of parallel rays infinite.
         let near = (near * (1.0 - SLACK.copysign(near))).max(tmin);
         let far = (far * (1.0 + SLACK.copysign(far))).min(tmax);

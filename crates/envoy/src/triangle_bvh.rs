@@ -1,6 +1,6 @@
 //! [`TriangleBvh`]: a BVH over a triangle mesh, ready for ray queries.
 
-use crate::build::{BuildOptions, build_bvh2};
+use crate::build::{BuildOptions, BuildScratch, build_bvh2_into};
 use crate::bvh::{Bvh2, BvhStats};
 use crate::intersect::WatertightRay;
 use crate::traverse::{Counters, LeafQuery, RayStats, traverse_bvh2};
@@ -16,12 +16,28 @@ const RAYS_PER_TASK: usize = 256;
 ///
 /// Leaves then read their triangles from consecutive memory, with no index indirection; the
 /// copy costs 36 bytes per triangle. Hits report the caller's original triangle index.
-#[derive(Clone, Debug)]
+///
+/// For a scene that changes every frame, [`TriangleBvh::rebuild`] builds again into the same
+/// memory (the tree, the triangle copy and the builder's working buffers are all reused).
+#[derive(Debug)]
 pub struct TriangleBvh {
     bvh: Bvh2,
     /// `tris[k]` is triangle `bvh.prim_indices[k]`.
     tris: Vec<[Vec3; 3]>,
     options: BuildOptions,
+    scratch: BuildScratch,
+}
+
+impl Clone for TriangleBvh {
+    /// Clones the tree and triangles; the clone starts with empty working buffers.
+    fn clone(&self) -> Self {
+        Self {
+            bvh: self.bvh.clone(),
+            tris: self.tris.clone(),
+            options: self.options,
+            scratch: BuildScratch::default(),
+        }
+    }
 }
 
 impl TriangleBvh {
@@ -29,7 +45,21 @@ impl TriangleBvh {
     /// [`rayon::ThreadPool::install`] to choose the thread count). Triangles that cannot be hit
     /// (a NaN or infinite vertex, or zero area: see [`TriangleMesh::is_hittable`]) are left out.
     pub fn build(mesh: &TriangleMesh<'_>, options: &BuildOptions) -> Self {
-        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+        let mut bvh = Self {
+            bvh: Bvh2::empty(),
+            tris: Vec::new(),
+            options: *options,
+            scratch: BuildScratch::default(),
+        };
+        bvh.rebuild(mesh);
+        bvh
+    }
+
+    /// Builds again over `mesh` (the same mesh after its vertices moved, or another one) with
+    /// the same options, reusing all memory from the previous build.
+    pub fn rebuild(&mut self, mesh: &TriangleMesh<'_>) {
+        let mut boxes = std::mem::take(&mut self.scratch.boxes);
+        (0..mesh.triangle_count())
             .into_par_iter()
             .with_min_len(1 << 12)
             .map(|i| {
@@ -39,18 +69,21 @@ impl TriangleBvh {
                     Aabb::EMPTY
                 }
             })
-            .collect();
-        let bvh = build_bvh2(&boxes, options);
-        let tris = bvh
+            .collect_into_vec(&mut boxes);
+        build_bvh2_into(&boxes, &self.options, &mut self.scratch, &mut self.bvh);
+        self.scratch.boxes = boxes;
+        self.bvh
             .prim_indices
             .par_iter()
+            .with_min_len(1 << 12)
             .map(|&i| mesh.triangle(i as usize))
-            .collect();
-        Self {
-            bvh,
-            tris,
-            options: *options,
-        }
+            .collect_into_vec(&mut self.tris);
+    }
+
+    /// Frees the builder's working buffers (about 100 bytes per triangle) that are kept for
+    /// [`TriangleBvh::rebuild`]; the tree stays usable.
+    pub fn release_build_memory(&mut self) {
+        self.scratch = BuildScratch::default();
     }
 
     /// The tree.
@@ -220,5 +253,35 @@ impl<const ANY: bool> LeafQuery for TriangleQuery<'_, ANY> {
             }
         }
         found
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Builder;
+    use crate::procedural::sphere;
+
+    #[test]
+    fn rebuild_reuses_memory_and_matches_a_fresh_build() {
+        let meshes = [sphere(40, 80), sphere(8, 12), sphere(60, 90), sphere(2, 3)];
+        for builder in Builder::ALL.iter().copied() {
+            let opts = BuildOptions::with_builder(builder);
+            let mut bvh = TriangleBvh::build(&meshes[0], &opts);
+            for m in &meshes {
+                bvh.rebuild(m);
+                let fresh = TriangleBvh::build(m, &opts);
+                assert_eq!(bvh.bvh.nodes, fresh.bvh.nodes, "{builder}");
+                assert_eq!(bvh.bvh.prim_indices, fresh.bvh.prim_indices, "{builder}");
+                assert_eq!(bvh.tris, fresh.tris, "{builder}");
+            }
+            bvh.rebuild(&TriangleMesh::empty());
+            assert!(bvh.bvh().is_empty() && bvh.triangle_count() == 0);
+            bvh.release_build_memory();
+            let r = Ray::new(Vec3::new(0.0, 0.0, -5.0), Vec3::new(0.0, 0.0, 1.0));
+            assert!(bvh.intersect(&r).is_none());
+            let copy = bvh.clone();
+            assert!(copy.bvh().is_empty());
+        }
     }
 }

@@ -21,9 +21,9 @@
 //!
 //! Every phase is deterministic, so one thread and many give the same tree.
 
+use super::BuildOptions;
 use super::morton::{centroid_bounds, morton_codes};
-use super::radix_sort::radix_sort_pairs;
-use super::{BuildOptions, BuildPrims};
+use super::radix_sort::radix_sort_pairs_with;
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Vec3};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -48,55 +48,87 @@ pub struct LbvhTimings {
     pub collapse_ms: f64,
 }
 
-pub(crate) fn build(prims: BuildPrims<'_>, options: &BuildOptions) -> Bvh2 {
-    build_timed(prims, options).0
+/// The LBVH's reusable buffers (see [`super::BuildScratch`]).
+#[derive(Default)]
+pub(crate) struct LbvhScratch {
+    keys: Vec<u64>,
+    keys_tmp: Vec<u64>,
+    ids_tmp: Vec<u32>,
+    radix_nodes: Vec<RadixNode>,
+    parents: Vec<AtomicU32>,
+    states: Vec<NodeState>,
+    visits: Vec<AtomicU32>,
 }
 
-pub(crate) fn build_timed(prims: BuildPrims<'_>, options: &BuildOptions) -> (Bvh2, LbvhTimings) {
+/// Grows `v` to at least `n` entries; existing entries keep their (stale) values.
+fn ensure_len<T: Default>(v: &mut Vec<T>, n: usize) {
+    if v.len() < n {
+        v.resize_with(n, T::default);
+    }
+}
+
+/// Builds the LBVH over the primitives `ids` (valid boxes only; options clamped) into `out`,
+/// reusing `scratch` and `out`'s memory. `ids` is consumed: it comes back holding the previous
+/// primitive order's buffer. Returns the phase timings.
+pub(crate) fn build_into(
+    boxes: &[Aabb],
+    options: &BuildOptions,
+    ids: &mut Vec<u32>,
+    scratch: &mut LbvhScratch,
+    out: &mut Bvh2,
+) -> LbvhTimings {
+    use rayon::prelude::*;
     let mut timings = LbvhTimings::default();
-    let t0 = std::time::Instant::now();
     let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
 
-    let BuildPrims { mut ids, boxes } = prims;
+    let t = std::time::Instant::now();
     let bits = options.morton_bits;
-    let bounds = centroid_bounds(boxes, &ids);
-    let mut keys = morton_codes(boxes, &ids, &bounds, bits);
-    timings.morton_ms = ms(t0);
+    let bounds = centroid_bounds(boxes, ids);
+    morton_codes(boxes, ids, &bounds, bits, &mut scratch.keys);
+    timings.morton_ms = ms(t);
 
     let t = std::time::Instant::now();
-    radix_sort_pairs(&mut keys, &mut ids, bits.total_bits());
+    radix_sort_pairs_with(
+        &mut scratch.keys,
+        ids,
+        bits.total_bits(),
+        &mut scratch.keys_tmp,
+        &mut scratch.ids_tmp,
+    );
     timings.sort_ms = ms(t);
 
     let n = ids.len();
+    out.nodes.clear();
     if n == 1 {
-        let b = boxes[ids[0] as usize];
-        return (
-            Bvh2 {
-                nodes: vec![Bvh2Node::leaf(b, 0, 1)],
-                prim_indices: ids,
-            },
-            timings,
-        );
+        out.nodes.push(Bvh2Node::leaf(boxes[ids[0] as usize], 0, 1));
+        std::mem::swap(&mut out.prim_indices, ids);
+        return timings;
     }
 
     let t = std::time::Instant::now();
-    let tree = RadixTree::new(&keys);
+    ensure_len(&mut scratch.parents, 2 * n - 1);
+    let tree = RadixTree::build(&scratch.keys, &mut scratch.radix_nodes, &scratch.parents);
     timings.tree_ms = ms(t);
 
     let t = std::time::Instant::now();
-    let info = SubtreeInfo::compute(&tree, boxes, &ids, options);
+    ensure_len(&mut scratch.states, n - 1);
+    ensure_len(&mut scratch.visits, n - 1);
+    scratch.visits[..n - 1]
+        .par_iter()
+        .with_min_len(1 << 14)
+        .for_each(|v| v.store(0, Ordering::Relaxed));
+    let info = SubtreeInfo {
+        states: &scratch.states[..n - 1],
+        visits: &scratch.visits[..n - 1],
+    };
+    info.compute(&tree, boxes, ids, options);
     timings.bounds_ms = ms(t);
 
     let t = std::time::Instant::now();
-    let nodes = emit(&tree, &info, boxes, &ids);
+    emit(&tree, &info, boxes, ids, &mut out.nodes);
+    std::mem::swap(&mut out.prim_indices, ids);
     timings.collapse_ms = ms(t);
-    (
-        Bvh2 {
-            nodes,
-            prim_indices: ids,
-        },
-        timings,
-    )
+    timings
 }
 
 /// One internal node of the radix tree.
@@ -109,19 +141,19 @@ struct RadixNode {
 }
 
 /// The binary radix tree over `n` sorted keys: `n − 1` internal nodes, root at 0.
-struct RadixTree {
-    nodes: Vec<RadixNode>,
+struct RadixTree<'a> {
+    nodes: &'a [RadixNode],
     /// Parent of each internal node `i` at `i`, of each leaf `k` at `n − 1 + k` (the root's
     /// entry is unused).
-    parents: Vec<AtomicU32>,
+    parents: &'a [AtomicU32],
 }
 
-impl RadixTree {
-    fn new(keys: &[u64]) -> Self {
+impl<'a> RadixTree<'a> {
+    /// Builds the tree for `keys` into the reused buffers (`parents` holds at least `2n − 1`).
+    fn build(keys: &[u64], nodes: &'a mut Vec<RadixNode>, parents: &'a [AtomicU32]) -> Self {
         use rayon::prelude::*;
         let n = keys.len();
-        let parents: Vec<AtomicU32> = (0..2 * n - 1).map(|_| AtomicU32::new(0)).collect();
-        let nodes = (0..n - 1)
+        (0..n - 1)
             .into_par_iter()
             .with_min_len(1 << 10)
             .map(|i| {
@@ -137,7 +169,7 @@ impl RadixTree {
                 }
                 node
             })
-            .collect();
+            .collect_into_vec(nodes);
         Self { nodes, parents }
     }
 
@@ -215,10 +247,10 @@ impl RadixTree {
     }
 }
 
-/// What the bottom-up pass records for one internal node, in one 48-byte record so that the
+/// What the bottom-up pass records for one internal node, in one 32-byte record so that the
 /// walk touches one cache line per node.
 #[derive(Default)]
-#[repr(C, align(16))]
+#[repr(C, align(32))]
 struct NodeState {
     /// The box as six `f32` bit patterns (min xyz, max xyz).
     bounds: [AtomicU32; 6],
@@ -226,22 +258,19 @@ struct NodeState {
     cost: AtomicU32,
     /// Nodes this subtree takes in the flat layout; 1 when it collapses into a leaf.
     size: AtomicU32,
-    /// Arrivals so far (0, 1, 2) of the node's children in the bottom-up walk.
-    visits: AtomicU32,
 }
 
 /// Per internal node: box, SAH cost and emitted size, filled in by the bottom-up pass.
-struct SubtreeInfo {
-    states: Vec<NodeState>,
+struct SubtreeInfo<'a> {
+    states: &'a [NodeState],
+    /// Arrivals so far (0, 1, 2) of each node's children in the bottom-up walk; all 0 at start.
+    visits: &'a [AtomicU32],
 }
 
-impl SubtreeInfo {
-    fn compute(tree: &RadixTree, boxes: &[Aabb], ids: &[u32], options: &BuildOptions) -> Self {
+impl SubtreeInfo<'_> {
+    fn compute(&self, tree: &RadixTree<'_>, boxes: &[Aabb], ids: &[u32], options: &BuildOptions) {
         use rayon::prelude::*;
-        let m = tree.nodes.len();
-        let info = Self {
-            states: (0..m).map(|_| NodeState::default()).collect(),
-        };
+        let info = self;
         let sah = options.sah;
         let max_leaf = options.max_leaf_size;
         (0..ids.len())
@@ -253,7 +282,7 @@ impl SubtreeInfo {
                     // The first child to arrive stops; the second finds both children done.
                     // AcqRel: the first child's results (written before its increment) are
                     // visible to the second after its increment.
-                    if info.states[node].visits.fetch_add(1, Ordering::AcqRel) == 0 {
+                    if info.visits[node].fetch_add(1, Ordering::AcqRel) == 0 {
                         return;
                     }
                     let RadixNode {
@@ -279,7 +308,6 @@ impl SubtreeInfo {
                     node = tree.internal_parent(node);
                 }
             });
-        info
     }
 
     fn store(&self, node: usize, b: &Aabb, cost: f32, size: u32) {
@@ -326,11 +354,18 @@ impl SubtreeInfo {
     }
 }
 
-/// Writes the collapsed tree into the flat layout: root at 0, each internal node's children in
-/// a pair, the left child's descendants right after the pair, then the right child's.
-fn emit(tree: &RadixTree, info: &SubtreeInfo, boxes: &[Aabb], ids: &[u32]) -> Vec<Bvh2Node> {
+/// Writes the collapsed tree into `nodes` in the flat layout: root at 0, each internal node's
+/// children in a pair, the left child's descendants right after the pair, then the right's.
+fn emit(
+    tree: &RadixTree<'_>,
+    info: &SubtreeInfo<'_>,
+    boxes: &[Aabb],
+    ids: &[u32],
+    nodes: &mut Vec<Bvh2Node>,
+) {
     let total = info.size_of(0) as usize;
-    let mut nodes = vec![Bvh2Node::leaf(Aabb::EMPTY, 0, 1); total];
+    nodes.clear();
+    nodes.resize(total, Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
     let ctx = Emit {
         tree,
         info,
@@ -341,12 +376,11 @@ fn emit(tree: &RadixTree, info: &SubtreeInfo, boxes: &[Aabb], ids: &[u32]) -> Ve
     if total > 1 {
         ctx.descendants(0, &mut nodes[1..], 1);
     }
-    nodes
 }
 
 struct Emit<'a> {
-    tree: &'a RadixTree,
-    info: &'a SubtreeInfo,
+    tree: &'a RadixTree<'a>,
+    info: &'a SubtreeInfo<'a>,
     boxes: &'a [Aabb],
     ids: &'a [u32],
 }
@@ -402,17 +436,15 @@ mod tests {
     use crate::build::{BuildOptions, Builder, MortonBits, build_bvh2};
     use crate::rays::Pcg32;
 
-    fn tree_from_keys(keys: &[u64]) -> RadixTree {
-        RadixTree::new(keys)
-    }
-
     /// Checks the radix tree: every leaf reached once, ranges nest, children split the range.
     fn check_tree(keys: &[u64]) {
         let n = keys.len();
         if n < 2 {
             return;
         }
-        let t = tree_from_keys(keys);
+        let mut nodes = Vec::new();
+        let parents: Vec<AtomicU32> = (0..2 * n - 1).map(|_| AtomicU32::new(0)).collect();
+        let t = RadixTree::build(keys, &mut nodes, &parents);
         let mut seen = vec![0u32; n];
         let mut stack = vec![0u32];
         let mut internal_seen = vec![false; n - 1];

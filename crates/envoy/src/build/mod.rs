@@ -127,47 +127,90 @@ impl BuildOptions {
     }
 }
 
-/// The primitives a builder works on: the ids of those with finite, non-empty bounds.
-pub(crate) struct BuildPrims<'a> {
-    /// Ids (indices into `boxes`) of the primitives kept, ascending.
-    pub ids: Vec<u32>,
-    /// Box per primitive id (indexed by id, including the ones left out).
-    pub boxes: &'a [Aabb],
+/// Buffers that builders reuse from one build to the next.
+///
+/// A renderer that rebuilds every frame keeps one of these (or a [`crate::TriangleBvh`], which
+/// holds one) and builds into it: on some machines touching freshly allocated pages costs more
+/// than the build itself (about 1 ms per MiB was measured on the 2-core CI machine), and reuse
+/// avoids it. Holds roughly 100 bytes per primitive between builds; drop it to free them.
+#[derive(Default)]
+pub struct BuildScratch {
+    /// Primitive boxes (filled by callers that compute them, such as `TriangleBvh`).
+    pub(crate) boxes: Vec<Aabb>,
+    /// Ids of the primitives kept.
+    ids: Vec<u32>,
+    lbvh: lbvh::LbvhScratch,
 }
 
-impl<'a> BuildPrims<'a> {
-    fn new(boxes: &'a [Aabb]) -> Self {
-        let ids = (0..boxes.len() as u32)
+impl std::fmt::Debug for BuildScratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BuildScratch")
+            .field("capacity", &self.ids.capacity())
+            .finish_non_exhaustive()
+    }
+}
+
+/// Writes into `ids` the primitives with finite, non-empty boxes, ascending.
+fn collect_valid_ids(boxes: &[Aabb], ids: &mut Vec<u32>) {
+    let valid = |b: &Aabb| b.is_valid() && b.is_finite();
+    if boxes.par_iter().with_min_len(1 << 12).all(valid) {
+        // The common case, written straight into the reused buffer.
+        (0..boxes.len() as u32)
             .into_par_iter()
-            .filter(|&i| {
-                let b = &boxes[i as usize];
-                b.is_valid() && b.is_finite()
-            })
-            .collect();
-        Self { ids, boxes }
+            .collect_into_vec(ids);
+    } else {
+        ids.clear();
+        ids.par_extend(
+            (0..boxes.len() as u32)
+                .into_par_iter()
+                .filter(|&i| valid(&boxes[i as usize])),
+        );
     }
 }
 
 /// Builds an LBVH like [`build_bvh2`] with [`Builder::Lbvh`], also returning the time spent in
 /// each phase (for the build benchmark's breakdown).
-pub fn build_lbvh_timed(boxes: &[Aabb], options: &BuildOptions) -> (Bvh2, LbvhTimings) {
-    let prims = BuildPrims::new(boxes);
-    if prims.ids.is_empty() {
-        return (Bvh2::empty(), LbvhTimings::default());
+pub fn build_lbvh_timed(
+    boxes: &[Aabb],
+    options: &BuildOptions,
+    scratch: &mut BuildScratch,
+    out: &mut Bvh2,
+) -> LbvhTimings {
+    collect_valid_ids(boxes, &mut scratch.ids);
+    if scratch.ids.is_empty() {
+        *out = Bvh2::empty();
+        return LbvhTimings::default();
     }
-    lbvh::build_timed(prims, &options.clamped())
+    let options = options.clamped();
+    lbvh::build_into(boxes, &options, &mut scratch.ids, &mut scratch.lbvh, out)
 }
 
 /// Builds a BVH2 over primitives given by their boxes (`boxes[i]` is primitive `i`).
 pub fn build_bvh2(boxes: &[Aabb], options: &BuildOptions) -> Bvh2 {
-    let prims = BuildPrims::new(boxes);
-    if prims.ids.is_empty() {
-        return Bvh2::empty();
+    let mut out = Bvh2::empty();
+    build_bvh2_into(boxes, options, &mut BuildScratch::default(), &mut out);
+    out
+}
+
+/// As [`build_bvh2`], reusing the memory of `scratch` and of the previous tree in `out`.
+pub fn build_bvh2_into(
+    boxes: &[Aabb],
+    options: &BuildOptions,
+    scratch: &mut BuildScratch,
+    out: &mut Bvh2,
+) {
+    collect_valid_ids(boxes, &mut scratch.ids);
+    if scratch.ids.is_empty() {
+        out.nodes.clear();
+        out.prim_indices.clear();
+        return;
     }
     let options = options.clamped();
     match options.builder {
-        Builder::Sah => sah::build(prims, &options),
-        Builder::Lbvh => lbvh::build(prims, &options),
+        Builder::Sah => *out = sah::build(&scratch.ids, boxes, &options),
+        Builder::Lbvh => {
+            lbvh::build_into(boxes, &options, &mut scratch.ids, &mut scratch.lbvh, out);
+        }
     }
 }
 

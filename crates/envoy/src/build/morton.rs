@@ -84,8 +84,15 @@ pub fn centroid_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
         .reduce(|| Aabb::EMPTY, Aabb::union)
 }
 
-/// The Morton code of each primitive in `ids` (box centres quantised over `bounds`), in parallel.
-pub fn morton_codes(boxes: &[Aabb], ids: &[u32], bounds: &Aabb, bits: MortonBits) -> Vec<u64> {
+/// The Morton code of each primitive in `ids` (box centres quantised over `bounds`), computed
+/// in parallel into `codes` (whose memory is reused).
+pub fn morton_codes(
+    boxes: &[Aabb],
+    ids: &[u32],
+    bounds: &Aabb,
+    bits: MortonBits,
+    codes: &mut Vec<u64>,
+) {
     let e = bounds.extent();
     // A flat axis (all centres in a plane) maps to 0 rather than dividing by zero.
     let inv = |x: f32| if x > 0.0 { 1.0 / x } else { 0.0 };
@@ -97,7 +104,7 @@ pub fn morton_codes(boxes: &[Aabb], ids: &[u32], bounds: &Aabb, bits: MortonBits
             let c = boxes[i as usize].center();
             morton_code((c - min).mul_elem(inv_extent), bits)
         })
-        .collect()
+        .collect_into_vec(codes);
 }
 
 #[cfg(test)]

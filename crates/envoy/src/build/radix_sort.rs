@@ -50,18 +50,31 @@ impl<T: Copy> DisjointWriter<T> {
 /// Sorts `keys` ascending, permuting `values` alongside, looking at the low `key_bits` bits of
 /// the keys only (higher bits must be zero). Stable. Runs on the current rayon pool.
 pub fn radix_sort_pairs(keys: &mut Vec<u64>, values: &mut Vec<u32>, key_bits: u32) {
+    radix_sort_pairs_with(keys, values, key_bits, &mut Vec::new(), &mut Vec::new());
+}
+
+/// As [`radix_sort_pairs`], with the two working buffers supplied by the caller so that repeated
+/// sorts reuse their memory (fresh pages cost more than the sort itself on some machines).
+pub fn radix_sort_pairs_with(
+    keys: &mut Vec<u64>,
+    values: &mut Vec<u32>,
+    key_bits: u32,
+    keys_tmp: &mut Vec<u64>,
+    values_tmp: &mut Vec<u32>,
+) {
     assert_eq!(keys.len(), values.len());
     let n = keys.len();
     if n < 2 {
         return;
     }
-    let mut keys_tmp = vec![0u64; n];
-    let mut values_tmp = vec![0u32; n];
+    // Every slot is written by the pass before it is read, so the contents do not matter.
+    keys_tmp.resize(n, 0);
+    values_tmp.resize(n, 0);
     let mut shift = 0;
     while shift < key_bits {
-        if sort_pass(keys, values, &mut keys_tmp, &mut values_tmp, shift) {
-            std::mem::swap(keys, &mut keys_tmp);
-            std::mem::swap(values, &mut values_tmp);
+        if sort_pass(keys, values, keys_tmp, values_tmp, shift) {
+            std::mem::swap(keys, keys_tmp);
+            std::mem::swap(values, values_tmp);
         }
         shift += DIGIT_BITS;
     }

@@ -17,16 +17,16 @@
 //! whole build O(n log n) — the classic trick for exact sweep builders. Serial on purpose: this
 //! is the quality baseline that the parallel builders are measured against.
 
-use super::{BuildOptions, BuildPrims};
+use super::BuildOptions;
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Vec3};
 
-/// Builds the tree (the caller has removed invalid primitives and clamped the options).
-pub(crate) fn build(prims: BuildPrims, options: &BuildOptions) -> Bvh2 {
-    let n = prims.ids.len();
-    let centers: Vec<Vec3> = prims.boxes.iter().map(|b| b.center()).collect();
+/// Builds the tree over primitives `ids` (valid boxes only; the options clamped).
+pub(crate) fn build(ids: &[u32], boxes: &[Aabb], options: &BuildOptions) -> Bvh2 {
+    let n = ids.len();
+    let centers: Vec<Vec3> = boxes.iter().map(|b| b.center()).collect();
     let order = [0, 1, 2].map(|axis| {
-        let mut ids = prims.ids.clone();
+        let mut ids = ids.to_vec();
         // Ties broken by id, so the tree does not depend on the sort's internals.
         ids.sort_unstable_by(|&a, &b| {
             let (ca, cb) = (centers[a as usize][axis], centers[b as usize][axis]);
@@ -35,12 +35,12 @@ pub(crate) fn build(prims: BuildPrims, options: &BuildOptions) -> Bvh2 {
         ids
     });
     let mut sweep = Sweep {
-        boxes: prims.boxes,
+        boxes,
         options,
         order,
         scratch: vec![0; n],
         right_area: vec![0.0; n],
-        goes_left: vec![false; prims.boxes.len()],
+        goes_left: vec![false; boxes.len()],
         nodes: Vec::with_capacity(2 * n),
     };
     sweep.nodes.push(Bvh2Node::leaf(Aabb::EMPTY, 0, 1)); // the root, filled in below

@@ -53,6 +53,8 @@ pub struct LbvhTimings {
 pub(crate) struct LbvhScratch {
     keys: Vec<u64>,
     keys_tmp: Vec<u64>,
+    /// Primitive boxes in sorted (Morton) order.
+    sorted_boxes: Vec<Aabb>,
     ids_tmp: Vec<u32>,
     radix_nodes: Vec<RadixNode>,
     parents: Vec<AtomicU32>,
@@ -111,6 +113,13 @@ pub(crate) fn build_into(
     timings.tree_ms = ms(t);
 
     let t = std::time::Instant::now();
+    // Gather the boxes into curve order once: the bottom-up pass and the emission then read
+    // them in near-sequential order instead of chasing `boxes[ids[k]]` across memory.
+    ids.par_iter()
+        .with_min_len(1 << 12)
+        .map(|&i| boxes[i as usize])
+        .collect_into_vec(&mut scratch.sorted_boxes);
+    let boxes = &scratch.sorted_boxes[..];
     ensure_len(&mut scratch.states, n - 1);
     ensure_len(&mut scratch.visits, n - 1);
     scratch.visits[..n - 1]
@@ -121,11 +130,11 @@ pub(crate) fn build_into(
         states: &scratch.states[..n - 1],
         visits: &scratch.visits[..n - 1],
     };
-    info.compute(&tree, boxes, ids, options);
+    info.compute(&tree, boxes, options);
     timings.bounds_ms = ms(t);
 
     let t = std::time::Instant::now();
-    emit(&tree, &info, boxes, ids, &mut out.nodes);
+    emit(&tree, &info, boxes, &mut out.nodes);
     std::mem::swap(&mut out.prim_indices, ids);
     timings.collapse_ms = ms(t);
     timings
@@ -268,12 +277,13 @@ struct SubtreeInfo<'a> {
 }
 
 impl SubtreeInfo<'_> {
-    fn compute(&self, tree: &RadixTree<'_>, boxes: &[Aabb], ids: &[u32], options: &BuildOptions) {
+    /// `boxes` are in sorted order (`boxes[k]` is leaf `k`'s).
+    fn compute(&self, tree: &RadixTree<'_>, boxes: &[Aabb], options: &BuildOptions) {
         use rayon::prelude::*;
         let info = self;
         let sah = options.sah;
         let max_leaf = options.max_leaf_size;
-        (0..ids.len())
+        (0..boxes.len())
             .into_par_iter()
             .with_min_len(1 << 10)
             .for_each(|leaf| {
@@ -289,8 +299,8 @@ impl SubtreeInfo<'_> {
                         children: [l, r],
                         range: [lo, hi],
                     } = tree.nodes[node];
-                    let (bl, cl, sl) = info.child(l, boxes, ids, sah.intersection);
-                    let (br, cr, sr) = info.child(r, boxes, ids, sah.intersection);
+                    let (bl, cl, sl) = info.child(l, boxes, sah.intersection);
+                    let (br, cr, sr) = info.child(r, boxes, sah.intersection);
                     let b = bl.union(br);
                     let area = b.half_area();
                     let count = hi - lo + 1;
@@ -338,9 +348,9 @@ impl SubtreeInfo<'_> {
 
     /// Box, subtree cost and emitted size of a child reference.
     #[inline]
-    fn child(&self, c: u32, boxes: &[Aabb], ids: &[u32], c_isect: f32) -> (Aabb, f32, u32) {
+    fn child(&self, c: u32, boxes: &[Aabb], c_isect: f32) -> (Aabb, f32, u32) {
         if c & LEAF_BIT != 0 {
-            let b = boxes[ids[(c & !LEAF_BIT) as usize] as usize];
+            let b = boxes[(c & !LEAF_BIT) as usize];
             (b, c_isect * b.half_area(), 1)
         } else {
             let i = c as usize;
@@ -356,22 +366,11 @@ impl SubtreeInfo<'_> {
 
 /// Writes the collapsed tree into `nodes` in the flat layout: root at 0, each internal node's
 /// children in a pair, the left child's descendants right after the pair, then the right's.
-fn emit(
-    tree: &RadixTree<'_>,
-    info: &SubtreeInfo<'_>,
-    boxes: &[Aabb],
-    ids: &[u32],
-    nodes: &mut Vec<Bvh2Node>,
-) {
+fn emit(tree: &RadixTree<'_>, info: &SubtreeInfo<'_>, boxes: &[Aabb], nodes: &mut Vec<Bvh2Node>) {
     let total = info.size_of(0) as usize;
     nodes.clear();
     nodes.resize(total, Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
-    let ctx = Emit {
-        tree,
-        info,
-        boxes,
-        ids,
-    };
+    let ctx = Emit { tree, info, boxes };
     nodes[0] = ctx.flat_node(0, 1);
     if total > 1 {
         ctx.descendants(0, &mut nodes[1..], 1);
@@ -381,8 +380,8 @@ fn emit(
 struct Emit<'a> {
     tree: &'a RadixTree<'a>,
     info: &'a SubtreeInfo<'a>,
+    /// Boxes in sorted order.
     boxes: &'a [Aabb],
-    ids: &'a [u32],
 }
 
 impl Emit<'_> {
@@ -390,7 +389,7 @@ impl Emit<'_> {
     fn flat_node(&self, c: u32, first: u32) -> Bvh2Node {
         if c & LEAF_BIT != 0 {
             let pos = c & !LEAF_BIT;
-            return Bvh2Node::leaf(self.boxes[self.ids[pos as usize] as usize], pos, 1);
+            return Bvh2Node::leaf(self.boxes[pos as usize], pos, 1);
         }
         let b = self.info.bounds_of(c as usize);
         if self.info.size_of(c) == 1 {

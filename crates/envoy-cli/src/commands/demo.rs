@@ -1,5 +1,6 @@
 //! `envoy demo` (and `envoy` with no command): the built-in scene, end to end.
 
+use crate::common::outln;
 use crate::common::{millions_per_s, thread_pool, timed};
 use crate::render::{RenderSettings, Shading, render, write_png};
 use anyhow::Result;
@@ -58,7 +59,7 @@ pub fn run(a: &Args) -> Result<()> {
     let pool = thread_pool(a.threads)?;
     let mesh = envoy::procedural::demo_scene(a.detail);
     let n = mesh.triangle_count();
-    println!(
+    outln!(
         "Envoy demo: built-in scene, {n} triangles, builder {}, {} threads",
         a.builder,
         pool.current_num_threads()
@@ -66,7 +67,7 @@ pub fn run(a: &Args) -> Result<()> {
     pool.install(|| -> Result<()> {
         let (bvh, build_ms) = timed(|| TriangleBvh::build(&mesh, &BuildOptions::with_builder(a.builder)));
         let s = bvh.stats();
-        println!(
+        outln!(
             "build {build_ms:.1} ms ({:.2} Mprims/s), SAH cost {:.2}, {} nodes, depth {}, {:.1} MiB\n",
             millions_per_s(n, build_ms),
             s.sah_cost,
@@ -74,7 +75,7 @@ pub fn run(a: &Args) -> Result<()> {
             s.depth,
             s.memory_bytes as f64 / (1 << 20) as f64
         );
-        println!(
+        outln!(
             "{:<11} {:>9} {:>7} {:>13} {:>13} {:>11} {:>11}",
             "rays", "count", "hit %", "closest Mr/s", "any-hit Mr/s", "nodes/ray", "tris/ray"
         );
@@ -86,7 +87,7 @@ pub fn run(a: &Args) -> Result<()> {
             let hit_pct = 100.0 * hits.iter().filter(|h| h.is_hit()).count() as f64 / rays.len().max(1) as f64;
             let ((), any_ms) = timed(|| bvh.intersect_any_batch(&rays, &mut hits));
             let work = bvh.intersect_batch_counted(&rays, &mut hits);
-            println!(
+            outln!(
                 "{:<11} {:>9} {:>7.1} {:>13.2} {:>13.2} {:>11.2} {:>11.2}",
                 kind.name(),
                 rays.len(),
@@ -105,7 +106,7 @@ pub fn run(a: &Args) -> Result<()> {
         };
         let (img, render_ms) = timed(|| render(&mesh, &bvh, &settings));
         write_png(&a.out, &img)?;
-        println!(
+        outln!(
             "\nwrote {} ({}x{}, {:?} shading, {render_ms:.0} ms)",
             a.out.display(),
             a.size,

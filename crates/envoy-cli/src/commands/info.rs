@@ -1,6 +1,7 @@
 //! `envoy info MESH [--json]`.
 
 use crate::common::load_mesh;
+use crate::common::outln;
 use anyhow::Result;
 
 /// Arguments of `envoy info`.
@@ -33,16 +34,16 @@ pub fn run(a: &Args) -> Result<()> {
             "non_finite_triangles": s.non_finite_triangles,
             "unreferenced_vertices": s.unreferenced_vertices,
         });
-        println!("{v}");
+        outln!("{v}");
     } else {
-        println!("mesh                   {}", a.mesh);
-        println!("triangles              {}", s.triangles);
-        println!("vertices               {}", s.vertices);
-        println!("bounds min             {:?}", min);
-        println!("bounds max             {:?}", max);
-        println!("zero-area triangles    {}", s.zero_area_triangles);
-        println!("non-finite triangles   {}", s.non_finite_triangles);
-        println!("unreferenced vertices  {}", s.unreferenced_vertices);
+        outln!("mesh                   {}", a.mesh);
+        outln!("triangles              {}", s.triangles);
+        outln!("vertices               {}", s.vertices);
+        outln!("bounds min             {:?}", min);
+        outln!("bounds max             {:?}", max);
+        outln!("zero-area triangles    {}", s.zero_area_triangles);
+        outln!("non-finite triangles   {}", s.non_finite_triangles);
+        outln!("unreferenced vertices  {}", s.unreferenced_vertices);
     }
     Ok(())
 }

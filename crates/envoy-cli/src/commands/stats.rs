@@ -1,5 +1,6 @@
 //! `envoy stats --mesh MESH [--builder NAME] [--json]`.
 
+use crate::common::outln;
 use crate::common::{load_mesh, millions_per_s, thread_pool, timed};
 use anyhow::Result;
 use envoy::{BuildOptions, Builder, TriangleBvh};
@@ -46,38 +47,40 @@ pub fn run(a: &Args) -> Result<()> {
             "sah_constants": { "traversal": 1.0, "intersection": 1.0 },
             "memory_bytes": s.memory_bytes,
         });
-        println!("{v}");
+        outln!("{v}");
     } else {
-        println!("builder            {}", a.builder);
-        println!("triangles          {}", mesh.triangle_count());
-        println!(
+        outln!("builder            {}", a.builder);
+        outln!("triangles          {}", mesh.triangle_count());
+        outln!(
             "build              {build_ms:.1} ms ({:.2} Mprims/s, {} threads)",
             millions_per_s(mesh.triangle_count(), build_ms),
             pool.current_num_threads()
         );
-        println!(
+        outln!(
             "nodes              {} ({} internal, {} leaves)",
-            s.nodes, s.internal_nodes, s.leaves
+            s.nodes,
+            s.internal_nodes,
+            s.leaves
         );
-        println!("depth              {}", s.depth);
-        println!("mean leaf size     {:.2}", s.mean_leaf_size());
-        println!(
+        outln!("depth              {}", s.depth);
+        outln!("mean leaf size     {:.2}", s.mean_leaf_size());
+        outln!(
             "SAH cost           {:.3} (C_trav = 1, C_isect = 1)",
             s.sah_cost
         );
-        println!(
+        outln!(
             "memory             {} bytes ({:.1} per triangle)",
             s.memory_bytes,
             s.memory_bytes as f64 / mesh.triangle_count().max(1) as f64
         );
-        println!("leaf sizes         size: leaves");
+        outln!("leaf sizes         size: leaves");
         for (size, &n) in s
             .leaf_size_histogram
             .iter()
             .enumerate()
             .filter(|(_, n)| **n > 0)
         {
-            println!("                   {size:>4}: {n}");
+            outln!("                   {size:>4}: {n}");
         }
     }
     Ok(())

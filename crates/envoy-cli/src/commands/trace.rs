@@ -1,6 +1,7 @@
 //! `envoy trace --mesh MESH --rays FILE [--hits OUT] [--builder NAME] [--threads N] [--reps R]
 //! [--any-hit] [--json] [--counters] [--verify]`.
 
+use crate::common::outln;
 use crate::common::{load_mesh, median, millions_per_s, progress, thread_pool, timed};
 use anyhow::{Result, bail};
 use envoy::intersect::BruteForce;
@@ -127,10 +128,10 @@ pub fn run(a: &Args) -> Result<()> {
         if let Some(d) = disagreements {
             v["verify_disagreements"] = d.into();
         }
-        println!("{v}");
+        outln!("{v}");
     } else {
         let query = if a.any_hit { "any-hit" } else { "closest-hit" };
-        println!(
+        outln!(
             "{}: {} triangles, {} rays, {} threads, builder {}, {query}",
             a.mesh,
             mesh.triangle_count(),
@@ -138,13 +139,13 @@ pub fn run(a: &Args) -> Result<()> {
             pool.current_num_threads(),
             a.builder
         );
-        println!(
+        outln!(
             "build  {build_ms:>10.2} ms  {:>8.2} Mprims/s   SAH cost {:.2}, {} nodes",
             millions_per_s(mesh.triangle_count(), build_ms),
             stats.sah_cost,
             stats.nodes
         );
-        println!(
+        outln!(
             "trace  {trace_ms:>10.2} ms  {:>8.2} Mrays/s    {hit_count} hits",
             millions_per_s(rays.len(), trace_ms)
         );
@@ -152,7 +153,7 @@ pub fn run(a: &Args) -> Result<()> {
             print_counters(&c);
         }
         if let Some(d) = disagreements {
-            println!(
+            outln!(
                 "verify {d} of {} rays disagree with brute force",
                 rays.len()
             );
@@ -165,7 +166,7 @@ pub fn run(a: &Args) -> Result<()> {
 }
 
 fn print_counters(c: &RayStats) {
-    println!(
+    outln!(
         "work   {:.2} nodes visited, {:.2} triangles tested per ray",
         c.nodes_per_ray(),
         c.primitives_per_ray()

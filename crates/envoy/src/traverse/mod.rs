@@ -1,6 +1,6 @@
 //! Traversal kernels: walk a BVH with a ray and hand leaves to a primitive test.
 //!
-//! Each kernel is generic over a [`LeafQuery`] (what to do with a leaf's primitives: keep the
+//! Each kernel is generic over a `LeafQuery` (what to do with a leaf's primitives: keep the
 //! closest hit, or stop at the first) and a [`Counters`] sink. With `()` as the sink every count
 //! compiles away; with [`RayStats`] the kernel reports nodes visited and primitives tested.
 

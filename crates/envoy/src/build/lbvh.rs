@@ -193,17 +193,14 @@ impl<'a> RadixTree<'a> {
     /// Karras's per-node step: the children and key range of internal node `i`.
     #[inline]
     fn node(keys: &[u64], i: usize) -> RadixNode {
-        let n = keys.len() as i64;
         let ii = i as i64;
+        let ki = keys[i];
         let delta = |j: i64| -> i32 {
-            if j < 0 || j >= n {
-                return -1;
-            }
-            let (a, b) = (keys[i], keys[j as usize]);
-            if a != b {
-                (a ^ b).leading_zeros() as i32
-            } else {
-                64 + ((i as u32) ^ (j as u32)).leading_zeros() as i32
+            // A negative `j` wraps to a huge index: `get` answers both bounds at once.
+            match keys.get(j as usize) {
+                None => -1,
+                Some(&kj) if kj != ki => (ki ^ kj).leading_zeros() as i32,
+                Some(_) => 64 + ((i as u32) ^ (j as u32)).leading_zeros() as i32,
             }
         };
         // Direction of the range, and the prefix length that the sibling side has.
@@ -224,18 +221,19 @@ impl<'a> RadixTree<'a> {
         }
         let j = ii + l * d;
         // Binary search for the split: the last position sharing more than the range's prefix.
+        // Steps are ⌈l/2⌉, ⌈l/4⌉, …, 1 (shifts, not divisions: this loop is the phase's core).
         let delta_node = delta(j);
         let mut s = 0;
-        let mut div = 2;
+        let mut shift = 1;
         loop {
-            let t = (l + div - 1) / div;
+            let t = (l + (1 << shift) - 1) >> shift;
             if delta(ii + (s + t) * d) > delta_node {
                 s += t;
             }
             if t <= 1 {
                 break;
             }
-            div *= 2;
+            shift += 1;
         }
         let gamma = ii + s * d + d.min(0);
         let (lo, hi) = (ii.min(j), ii.max(j));

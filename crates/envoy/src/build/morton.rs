@@ -34,7 +34,7 @@ impl MortonBits {
 
 /// Spreads the low 10 bits of `v` so that two zero bits separate each (`abc` → `a00b00c`).
 #[inline]
-pub fn spread_bits_10(v: u32) -> u32 {
+pub const fn spread_bits_10(v: u32) -> u32 {
     let mut x = v & 0x3ff;
     x = (x | (x << 16)) & 0x0300_00ff;
     x = (x | (x << 8)) & 0x0300_f00f;
@@ -42,6 +42,18 @@ pub fn spread_bits_10(v: u32) -> u32 {
     x = (x | (x << 2)) & 0x0924_9249;
     x
 }
+
+/// `spread_bits_10` for every 10-bit value: one L1-resident lookup per axis replaces the five
+/// shift-and-mask steps in the hot loop of 30-bit codes.
+static SPREAD_10: [u32; 1024] = {
+    let mut t = [0u32; 1024];
+    let mut i = 0;
+    while i < 1024 {
+        t[i] = spread_bits_10(i as u32);
+        i += 1;
+    }
+    t
+};
 
 /// Spreads the low 21 bits of `v` so that two zero bits separate each.
 #[inline]
@@ -63,9 +75,9 @@ pub fn morton_code(unit: Vec3, bits: MortonBits) -> u64 {
     let (x, y, z) = (q(unit.x), q(unit.y), q(unit.z));
     match bits {
         MortonBits::Bits30 => {
-            (spread_bits_10(x as u32)
-                | (spread_bits_10(y as u32) << 1)
-                | (spread_bits_10(z as u32) << 2)) as u64
+            // `q` yields at most 1023 here (clamped), so the lookups are in range.
+            (SPREAD_10[x as usize] | (SPREAD_10[y as usize] << 1) | (SPREAD_10[z as usize] << 2))
+                as u64
         }
         MortonBits::Bits63 => {
             spread_bits_21(x) | (spread_bits_21(y) << 1) | (spread_bits_21(z) << 2)

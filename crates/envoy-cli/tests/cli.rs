@@ -142,7 +142,7 @@ fn rays_trace_hits_round_trip() {
     ] {
         assert!(v.get(key).is_some(), "trace --json lacks '{key}': {v}");
     }
-    assert_eq!(v["builder"], "sah");
+    assert_eq!(v["builder"], "binned");
     assert_eq!(v["threads"], 2);
     assert_eq!(v["rays"], 1000);
     // From the centre of a closed octahedron every ray hits.

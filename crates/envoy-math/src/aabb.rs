@@ -71,6 +71,40 @@ impl Aabb {
         Self::new(self.min.min(o.min), self.max.max(o.max))
     }
 
+    /// [`Aabb::union`] for boxes known to hold no NaN (such as the validated primitive boxes
+    /// inside a builder): plain compare-and-select per coordinate, one `minss`/`maxss` each,
+    /// instead of the NaN-aware `f32::min`/`f32::max` sequence. With a NaN the result is
+    /// unspecified (but no UB).
+    #[inline(always)]
+    pub fn union_finite(self, o: Self) -> Self {
+        #[inline(always)]
+        fn lo(a: f32, b: f32) -> f32 {
+            if a < b { a } else { b }
+        }
+        #[inline(always)]
+        fn hi(a: f32, b: f32) -> f32 {
+            if a > b { a } else { b }
+        }
+        Self::new(
+            Vec3::new(
+                lo(self.min.x, o.min.x),
+                lo(self.min.y, o.min.y),
+                lo(self.min.z, o.min.z),
+            ),
+            Vec3::new(
+                hi(self.max.x, o.max.x),
+                hi(self.max.y, o.max.y),
+                hi(self.max.z, o.max.z),
+            ),
+        )
+    }
+
+    /// [`Aabb::grow_point`] for a point known to hold no NaN (see [`Aabb::union_finite`]).
+    #[inline(always)]
+    pub fn grow_point_finite(self, p: Vec3) -> Self {
+        self.union_finite(Self::from_point(p))
+    }
+
     /// The overlap of both (may be empty, i.e. invalid).
     #[inline(always)]
     pub fn intersection(self, o: Self) -> Self {
@@ -161,6 +195,18 @@ mod tests {
         assert_eq!(Aabb::EMPTY.union(b), b);
         assert!(Aabb::EMPTY.is_empty());
         assert_eq!(Aabb::EMPTY.surface_area(), 0.0);
+    }
+
+    #[test]
+    fn finite_union_matches_union() {
+        let a = Aabb::new(Vec3::new(-1.0, 2.0, 0.0), Vec3::new(1.0, 3.0, 0.5));
+        let b = Aabb::new(Vec3::new(0.0, -2.0, 0.25), Vec3::new(4.0, 2.5, 0.3));
+        assert_eq!(a.union_finite(b), a.union(b));
+        assert_eq!(Aabb::EMPTY.union_finite(a), a);
+        assert_eq!(
+            a.grow_point_finite(Vec3::splat(9.0)),
+            a.grow_point(Vec3::splat(9.0))
+        );
     }
 
     #[test]

@@ -299,7 +299,7 @@ impl SubtreeInfo<'_> {
                     } = tree.nodes[node];
                     let (bl, cl, sl) = info.child(l, boxes, sah.intersection);
                     let (br, cr, sr) = info.child(r, boxes, sah.intersection);
-                    let b = bl.union(br);
+                    let b = bl.union_finite(br);
                     let area = b.half_area();
                     let count = hi - lo + 1;
                     let split_cost = sah.traversal * area + cl + cr;

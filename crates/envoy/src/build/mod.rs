@@ -7,8 +7,10 @@
 //! | name  | module   | algorithm |
 //! |-------|----------|-----------|
 //! | `sah` | [`sah`]  | reference top-down full-sweep SAH, serial |
+//! | `binned` | [`binned`] | parallel binned SAH (Wald 2007), 32 bins, parallel binning and subtrees |
 //! | `lbvh` | [`lbvh`] | Karras 2012 parallel linear BVH (Morton codes, radix sort, radix tree), SAH leaf collapse |
 
+pub mod binned;
 pub mod lbvh;
 pub mod morton;
 pub mod radix_sort;
@@ -27,19 +29,23 @@ use std::str::FromStr;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 pub enum Builder {
     /// Reference recursive top-down SAH with a full sweep over sorted centroids ([`sah`]).
-    #[default]
     Sah,
     /// Parallel linear BVH after Karras 2012, with SAH leaf collapse ([`lbvh`]).
     Lbvh,
+    /// Parallel binned SAH after Wald 2007 ([`binned`]); the default.
+    #[default]
+    Binned,
 }
 
 impl Builder {
     /// Every builder, in the order the CLI lists them.
-    pub const ALL: &'static [Builder] = &[Builder::Sah, Builder::Lbvh];
+    pub const ALL: &'static [Builder] = &[Builder::Sah, Builder::Binned, Builder::Lbvh];
 
-    /// The builder used when none is named: the best one available.
+    /// The builder used when none is named: the best one available — `binned`, whose trees
+    /// are within a fraction of a percent of the full sweep's SAH cost at a fraction of its
+    /// build time, on every thread.
     pub const fn best() -> Builder {
-        Builder::Sah
+        Builder::Binned
     }
 
     /// The builder's name on the command line.
@@ -47,6 +53,7 @@ impl Builder {
         match self {
             Builder::Sah => "sah",
             Builder::Lbvh => "lbvh",
+            Builder::Binned => "binned",
         }
     }
 }
@@ -211,6 +218,7 @@ pub fn build_bvh2_into(
         Builder::Lbvh => {
             lbvh::build_into(boxes, &options, &mut scratch.ids, &mut scratch.lbvh, out);
         }
+        Builder::Binned => binned::build_into(boxes, &options, &mut scratch.ids, out),
     }
 }
 
@@ -224,6 +232,6 @@ mod tests {
             assert_eq!(b.name().parse::<Builder>().unwrap(), b);
         }
         let err = "nope".parse::<Builder>().unwrap_err();
-        assert!(err.to_string().contains("available: sah, lbvh"));
+        assert!(err.to_string().contains("available: sah, binned, lbvh"));
     }
 }

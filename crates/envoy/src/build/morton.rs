@@ -93,7 +93,7 @@ pub fn centroid_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
                 b.grow_point(boxes[i as usize].center())
             })
         })
-        .reduce(|| Aabb::EMPTY, Aabb::union)
+        .reduce(|| Aabb::EMPTY, Aabb::union_finite)
 }
 
 /// The Morton code of each primitive in `ids` (box centres quantised over `bounds`), computed

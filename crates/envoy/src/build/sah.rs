@@ -77,7 +77,9 @@ impl Sweep<'_> {
     fn bounds_of(&self, begin: usize, end: usize) -> Aabb {
         self.order[0][begin..end]
             .iter()
-            .fold(Aabb::EMPTY, |b, &id| b.union(self.boxes[id as usize]))
+            .fold(Aabb::EMPTY, |b, &id| {
+                b.union_finite(self.boxes[id as usize])
+            })
     }
 
     fn subdivide(&mut self, index: usize, begin: usize, end: usize, depth: u32) {
@@ -128,12 +130,12 @@ impl Sweep<'_> {
             let ids = &self.order[axis][begin..end];
             let mut acc = Aabb::EMPTY;
             for i in (1..count).rev() {
-                acc = acc.union(self.boxes[ids[i] as usize]);
+                acc = acc.union_finite(self.boxes[ids[i] as usize]);
                 self.right_area[i] = acc.half_area();
             }
             let mut acc = Aabb::EMPTY;
             for i in 1..count {
-                acc = acc.union(self.boxes[ids[i - 1] as usize]);
+                acc = acc.union_finite(self.boxes[ids[i - 1] as usize]);
                 let w = acc.half_area() * i as f32 + self.right_area[i] * (count - i) as f32;
                 let off_centre = i.abs_diff(count / 2);
                 if w < best.weighted_area

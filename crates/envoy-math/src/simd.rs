@@ -95,6 +95,22 @@ pub trait Float: Lane + Debug + PartialEq {
     }
     /// The lanes as an array.
     fn to_array(self) -> Self::Array;
+    /// [`Float::load_array`], taking `self` (whose value is ignored) as evidence that this lane
+    /// type is usable: the native x86 types check the CPU in every constructor, and an
+    /// existing value already proves the check passed, so this form skips it — one vector load
+    /// in a hot loop instead of a load, a flag test and a branch.
+    #[inline(always)]
+    fn load_array_like(self, a: &Self::Array) -> Self {
+        let _ = self;
+        Self::load_array(a)
+    }
+    /// [`crate::Lane::splat`], taking `self` (whose value is ignored) as evidence that this
+    /// lane type is usable, like [`Float::load_array_like`]: no CPU check for native types.
+    #[inline(always)]
+    fn splat_like(self, v: f32) -> Self {
+        let _ = self;
+        Self::splat(v)
+    }
 
     /// Loads `WIDTH` values from the front of `s` (panics when `s` is shorter).
     fn load(s: &[f32]) -> Self;

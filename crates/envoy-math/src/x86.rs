@@ -583,6 +583,17 @@ impl Float for F32x8Avx {
         Self(unsafe { _mm256_loadu_ps(a.as_ptr()) })
     }
     #[inline(always)]
+    fn load_array_like(self, a: &[f32; 8]) -> Self {
+        // SAFETY: `self` exists, so AVX2 was checked (the type's SAFETY note); `a` is 32
+        // readable bytes, `loadu` is unaligned.
+        Self(unsafe { _mm256_loadu_ps(a.as_ptr()) })
+    }
+    #[inline(always)]
+    fn splat_like(self, v: f32) -> Self {
+        // SAFETY: `self` exists, so AVX2 was checked (the type's SAFETY note).
+        Self(unsafe { _mm256_set1_ps(v) })
+    }
+    #[inline(always)]
     fn to_array(self) -> [f32; 8] {
         self.arr()
     }
@@ -886,6 +897,17 @@ impl Float for F32x16Avx512 {
         Self(unsafe { _mm512_loadu_ps(a.as_ptr()) })
     }
     #[inline(always)]
+    fn load_array_like(self, a: &[f32; 16]) -> Self {
+        // SAFETY: `self` exists, so AVX-512 was checked (the type's SAFETY note); `a` is 64
+        // readable bytes, `loadu` is unaligned.
+        Self(unsafe { _mm512_loadu_ps(a.as_ptr()) })
+    }
+    #[inline(always)]
+    fn splat_like(self, v: f32) -> Self {
+        // SAFETY: `self` exists, so AVX-512 was checked (the type's SAFETY note).
+        Self(unsafe { _mm512_set1_ps(v) })
+    }
+    #[inline(always)]
     fn to_array(self) -> [f32; 16] {
         self.arr()
     }
@@ -1119,6 +1141,14 @@ mod tests {
             assert_eq!(pa.extract(i).to_bits(), na.extract(i).to_bits());
             assert_eq!(pm.test(i), nm.test(i));
         }
+        assert_eq!(
+            bits(pa.load_array_like(&b).to_array().as_ref()),
+            bits(na.load_array_like(&b).to_array().as_ref())
+        );
+        assert_eq!(
+            bits(pa.splat_like(-0.5).to_array().as_ref()),
+            bits(na.splat_like(-0.5).to_array().as_ref())
+        );
         let mut out = vec![0.0; N::WIDTH];
         na.replace(0, 7.0).store(&mut out);
         assert_eq!(out[0], 7.0);

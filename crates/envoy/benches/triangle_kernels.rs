@@ -16,11 +16,11 @@
 
 use criterion::measurement::{Measurement, ValueFormatter};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use envoy::Vec3;
 use envoy::intersect::{
-    MollerTrumbore, PackDispatch, PackKernel, Pluecker, TrianglePack, build_packs,
-    intersect_moller_trumbore, intersect_packs, intersect_pluecker,
+    MollerTrumbore, PackDispatch, PackKernel, Pluecker, TrianglePack, Watertight, WatertightRay,
+    build_packs, intersect_moller_trumbore, intersect_packs, intersect_pluecker,
 };
+use envoy::{Ray, Vec3};
 use envoy_math::AvailableIsa;
 use std::hint::black_box;
 
@@ -174,6 +174,22 @@ fn bench_set(c: &mut Criterion<CpuTime>, name: &str, tris: &[[Vec3; 3]], rays: &
             black_box(sum)
         })
     });
+    g.bench_function("scalar-loop/watertight", |b| {
+        b.iter(|| {
+            let mut sum = 0.0f32;
+            for &(o, d) in rays {
+                let wr = WatertightRay::new(&Ray::new(o, d));
+                let mut tmax = f32::INFINITY;
+                for tri in tris {
+                    if let Some(h) = wr.intersect(tri, 0.0, tmax) {
+                        tmax = h.t;
+                    }
+                }
+                sum += tmax;
+            }
+            black_box(sum)
+        })
+    });
 
     fn packs<K: PackKernel, const N: usize>(
         g: &mut criterion::BenchmarkGroup<'_, CpuTime>,
@@ -205,6 +221,10 @@ fn bench_set(c: &mut Criterion<CpuTime>, name: &str, tris: &[[Vec3; 3]], rays: &
     packs::<MollerTrumbore, 4>(&mut g, tris, rays);
     packs::<MollerTrumbore, 8>(&mut g, tris, rays);
     packs::<MollerTrumbore, 16>(&mut g, tris, rays);
+    packs::<Watertight, 1>(&mut g, tris, rays);
+    packs::<Watertight, 4>(&mut g, tris, rays);
+    packs::<Watertight, 8>(&mut g, tris, rays);
+    packs::<Watertight, 16>(&mut g, tris, rays);
     g.finish();
 }
 

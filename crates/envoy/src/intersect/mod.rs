@@ -15,9 +15,10 @@ mod watertight;
 
 pub use brute::BruteForce;
 pub use pack::{
-    MollerTrumbore, PackDispatch, PackHit, PackKernel, PackRay, Pluecker, TrianglePack,
-    TrianglePack1, TrianglePack4, TrianglePack8, TrianglePack16, build_packs, build_packs_with_ids,
-    intersect_packs, intersect_packs_generic, intersect_scalar_sequence,
+    MollerTrumbore, PackDispatch, PackHit, PackKernel, PackRay, Pluecker, PreparedRay,
+    TrianglePack, TrianglePack1, TrianglePack4, TrianglePack8, TrianglePack16, Watertight,
+    build_packs, build_packs_with_ids, intersect_packs, intersect_packs_generic,
+    intersect_packs_prepared, intersect_packs_prepared_generic, intersect_scalar_sequence,
 };
 pub use triangle::{TriangleHit, intersect_moller_trumbore, intersect_pluecker};
 pub use watertight::{WatertightRay, intersect_watertight};

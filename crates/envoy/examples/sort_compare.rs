@@ -6,11 +6,20 @@ use rayon::prelude::*;
 use std::time::Instant;
 
 fn main() {
-    let threads: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(1);
-    let n: usize = std::env::args().nth(2).and_then(|s| s.parse().ok()).unwrap_or(1_000_000);
+    let threads: usize = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let n: usize = std::env::args()
+        .nth(2)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1_000_000);
     let mut rng = Pcg32::new(1);
     let keys: Vec<u64> = (0..n).map(|_| (rng.next_u32() >> 2) as u64).collect();
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
     let (mut radix, mut rayon_ms) = (Vec::new(), Vec::new());
     let (mut kt, mut vt) = (Vec::new(), Vec::new());
     pool.install(|| {

@@ -376,19 +376,9 @@ fn best_split(bins: &Bins, used: usize) -> Option<Split> {
 
 #[cfg(test)]
 mod tests {
+    use crate::build::test_support::{assert_same_tree_on_one_and_two_threads, random_boxes};
     use crate::build::{BuildOptions, Builder, build_bvh2};
-    use crate::rays::Pcg32;
     use envoy_math::{Aabb, Vec3};
-
-    fn random_boxes(n: usize, seed: u64) -> Vec<Aabb> {
-        let mut rng = Pcg32::new(seed);
-        (0..n)
-            .map(|_| {
-                let p = Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 10.0;
-                Aabb::new(p, p + Vec3::splat(rng.next_f32() * 0.3))
-            })
-            .collect()
-    }
 
     #[test]
     fn trees_are_valid_for_small_large_and_odd_inputs() {
@@ -431,17 +421,7 @@ mod tests {
 
     #[test]
     fn one_and_two_threads_give_the_same_tree() {
-        let boxes = random_boxes(200_000, 3);
-        let run = |threads| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| build_bvh2(&boxes, &BuildOptions::with_builder(Builder::Binned)))
-        };
-        let (a, b) = (run(1), run(2));
-        assert_eq!(a.nodes, b.nodes);
-        assert_eq!(a.prim_indices, b.prim_indices);
+        assert_same_tree_on_one_and_two_threads(&random_boxes(200_000, 3), Builder::Binned);
     }
 
     #[test]

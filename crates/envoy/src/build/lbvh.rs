@@ -430,6 +430,7 @@ impl Emit<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::build::test_support::{assert_same_tree_on_one_and_two_threads, random_boxes};
     use crate::build::{BuildOptions, Builder, MortonBits, build_bvh2};
     use crate::rays::Pcg32;
 
@@ -491,16 +492,6 @@ mod tests {
         check_tree(&dup);
     }
 
-    fn random_boxes(n: usize, seed: u64) -> Vec<Aabb> {
-        let mut rng = Pcg32::new(seed);
-        (0..n)
-            .map(|_| {
-                let p = Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 10.0;
-                Aabb::new(p, p + Vec3::splat(rng.next_f32() * 0.3))
-            })
-            .collect()
-    }
-
     #[test]
     fn lbvh_trees_are_valid_for_small_and_odd_inputs() {
         for bits in [MortonBits::Bits30, MortonBits::Bits63] {
@@ -526,16 +517,6 @@ mod tests {
 
     #[test]
     fn one_and_two_threads_give_the_same_tree() {
-        let boxes = random_boxes(100_000, 3);
-        let run = |threads| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| build_bvh2(&boxes, &BuildOptions::with_builder(Builder::Lbvh)))
-        };
-        let (a, b) = (run(1), run(2));
-        assert_eq!(a.nodes, b.nodes);
-        assert_eq!(a.prim_indices, b.prim_indices);
+        assert_same_tree_on_one_and_two_threads(&random_boxes(100_000, 3), Builder::Lbvh);
     }
 }

@@ -222,6 +222,39 @@ pub fn build_bvh2_into(
     }
 }
 
+/// Helpers shared by the builders' unit tests.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use super::{BuildOptions, Builder, build_bvh2};
+    use crate::rays::Pcg32;
+    use envoy_math::{Aabb, Vec3};
+
+    /// `n` small random boxes in a 10³ cube.
+    pub fn random_boxes(n: usize, seed: u64) -> Vec<Aabb> {
+        let mut rng = Pcg32::new(seed);
+        (0..n)
+            .map(|_| {
+                let p = Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 10.0;
+                Aabb::new(p, p + Vec3::splat(rng.next_f32() * 0.3))
+            })
+            .collect()
+    }
+
+    /// Asserts that `builder` makes the same tree on one thread and on two.
+    pub fn assert_same_tree_on_one_and_two_threads(boxes: &[Aabb], builder: Builder) {
+        let run = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| build_bvh2(boxes, &BuildOptions::with_builder(builder)))
+        };
+        let (a, b) = (run(1), run(2));
+        assert_eq!(a.nodes, b.nodes);
+        assert_eq!(a.prim_indices, b.prim_indices);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

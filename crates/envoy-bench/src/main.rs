@@ -179,7 +179,7 @@ fn run(a: &Args) -> Result<()> {
         )],
     };
     if let Some(rev) = git_revision() {
-        info.notes.push(format!("Source: git {rev}."));
+        info.notes.push(format!("Source: {rev}."));
     }
     #[cfg(feature = "embree")]
     if peers.iter().any(|p| p.is_embree()) {
@@ -272,7 +272,8 @@ fn run(a: &Args) -> Result<()> {
     Ok(())
 }
 
-/// The checked-out commit, noting uncommitted changes, when run inside a git work tree.
+/// The checked-out commit when run inside a git work tree, noting uncommitted changes and
+/// whether the binary is older than that commit (then it may have been built from other code).
 fn git_revision() -> Option<String> {
     let git = |args: &[&str]| {
         std::process::Command::new("git")
@@ -283,13 +284,26 @@ fn git_revision() -> Option<String> {
             .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
     };
     let rev = git(&["rev-parse", "--short", "HEAD"])?;
+    let mut out = format!("git HEAD {rev} at run time");
     let dirty =
         git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
-    Some(if dirty {
-        format!("{rev} with uncommitted changes (the binary was built from the working tree)")
-    } else {
-        rev
-    })
+    if dirty {
+        out.push_str(", with uncommitted changes");
+    }
+    let built = std::env::current_exe()
+        .and_then(std::fs::metadata)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map(|d| d.as_secs());
+    let committed = git(&["log", "-1", "--format=%ct"]).and_then(|s| s.parse::<u64>().ok());
+    if let Some(b) = built {
+        out.push_str(&format!("; binary built {}", report::utc_time(b)));
+        if committed.is_some_and(|c| c > b) {
+            out.push_str(" (before HEAD was committed: it may not match HEAD)");
+        }
+    }
+    Some(out)
 }
 
 /// `/proc/loadavg`'s first three fields, or `unknown`.

@@ -24,7 +24,7 @@ mod embree;
 use anyhow::{Context as _, Result, bail};
 use clap::Parser;
 use envoy::rays::RayKind;
-use envoy::{Builder, Hit, Ray, RayStats, TriangleMesh};
+use envoy::{Builder, Hit, Layout, Ray, RayStats, TriangleMesh};
 use peers::{Built, Context, Peer, Prepared};
 use report::{Agreement, Row, RunInfo, SetResult};
 use scene::RaySet;
@@ -354,7 +354,7 @@ fn workload(
         }
     }
     if a.rays.contains(&RaySet::Shadow) {
-        let sah = [Peer::Envoy(Builder::Sah)];
+        let sah = [Peer::Envoy(Builder::Sah, Layout::Bvh2)];
         let prep = Prepared::new(mesh, &sah);
         let ctx = Context::new(threads, &sah, "")?;
         let built = Built::build(sah[0], &prep, &ctx)?;

@@ -2,7 +2,7 @@
 //! `embree` feature).
 
 use anyhow::{Result, bail};
-use envoy::{BuildOptions, Builder, Hit, Ray, RayStats, TriangleBvh, TriangleMesh};
+use envoy::{BuildOptions, Builder, Hit, Layout, Ray, RayStats, TriangleBvh, TriangleMesh};
 #[cfg(feature = "embree")]
 use rayon::prelude::*;
 
@@ -17,8 +17,8 @@ const RAYS_PER_TASK: usize = 256;
 /// One peer: a library and its build settings (and, for Embree, the tracing API).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Peer {
-    /// Envoy's `TriangleBvh` with this builder.
-    Envoy(Builder),
+    /// Envoy's `TriangleBvh` with this builder and node layout.
+    Envoy(Builder, Layout),
     /// Embree with this build quality, traced with `rtcIntersect1` / `rtcOccluded1`
     /// (`packets = false`) or 16-wide packets (`rtcIntersect16` / `rtcOccluded16`).
     #[cfg(feature = "embree")]
@@ -37,7 +37,9 @@ impl Peer {
     /// `embree-high-p16`, …
     pub fn name(self) -> String {
         match self {
-            Peer::Envoy(b) => format!("envoy-{}", b.name()),
+            // The default (fastest) layout goes unnamed: `envoy-binned`, `envoy-sah-bvh2`.
+            Peer::Envoy(b, l) if l == Layout::default() => format!("envoy-{}", b.name()),
+            Peer::Envoy(b, l) => format!("envoy-{}-{}", b.name(), l.name()),
             #[cfg(feature = "embree")]
             Peer::Embree {
                 quality,
@@ -56,14 +58,18 @@ impl Peer {
 
     /// True for the Embree peers.
     pub fn is_embree(self) -> bool {
-        !matches!(self, Peer::Envoy(_))
+        !matches!(self, Peer::Envoy(..))
     }
 
-    /// The peers run when none are named: every Envoy builder, then Embree LOW, MEDIUM and
-    /// HIGH with single-ray queries.
+    /// The peers run when none are named: every Envoy builder in the default layout, the
+    /// default builder in the binary layout, then Embree LOW, MEDIUM and HIGH with single-ray
+    /// queries.
     pub fn defaults() -> Vec<Peer> {
-        #[allow(unused_mut)]
-        let mut v: Vec<Peer> = Builder::ALL.iter().map(|&b| Peer::Envoy(b)).collect();
+        let mut v: Vec<Peer> = Builder::ALL
+            .iter()
+            .map(|&b| Peer::Envoy(b, Layout::default()))
+            .collect();
+        v.push(Peer::Envoy(Builder::best(), Layout::Bvh2));
         #[cfg(feature = "embree")]
         v.extend(embree::Quality::ALL.map(|quality| Peer::Embree {
             quality,
@@ -75,8 +81,14 @@ impl Peer {
 
     /// Every peer this binary can run (the defaults plus the packet and robust variants).
     pub fn available() -> Vec<Peer> {
-        #[allow(unused_mut)]
         let mut v = Self::defaults();
+        for &b in Builder::ALL {
+            for &l in Layout::ALL {
+                if !v.contains(&Peer::Envoy(b, l)) {
+                    v.push(Peer::Envoy(b, l));
+                }
+            }
+        }
         #[cfg(feature = "embree")]
         for (robust, packets) in [(false, true), (true, false), (true, true)] {
             v.extend(embree::Quality::ALL.map(|quality| Peer::Embree {
@@ -98,7 +110,7 @@ impl Peer {
             robust: false,
         };
         #[cfg(not(feature = "embree"))]
-        Peer::Envoy(Builder::Sah)
+        Peer::Envoy(Builder::Sah, Layout::Bvh2)
     }
 
     /// Parses a comma-separated list of peer names (`all` for every available one).
@@ -210,8 +222,11 @@ impl<'a> Built<'a> {
     /// Builds `peer`'s structure over the prepared mesh (the timed step).
     pub fn build(peer: Peer, prep: &'a Prepared<'_>, ctx: &'a Context) -> Result<Self> {
         match peer {
-            Peer::Envoy(b) => {
-                let options = BuildOptions::with_builder(b);
+            Peer::Envoy(b, layout) => {
+                let options = BuildOptions {
+                    layout,
+                    ..BuildOptions::with_builder(b)
+                };
                 Ok(Built::Envoy(Box::new(
                     ctx.pool.install(|| TriangleBvh::build(prep.mesh, &options)),
                 )))

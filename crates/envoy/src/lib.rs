@@ -38,7 +38,8 @@ pub mod traverse;
 mod triangle_bvh;
 
 pub use build::{BuildOptions, Builder};
-pub use envoy_math::{Aabb, Axis, Vec3};
+pub use bvh::Layout;
+pub use envoy_math::{Aabb, AvailableIsa, Axis, Isa, Vec3};
 pub use mesh::{MeshError, MeshSummary, TriangleMesh};
 pub use ray::{Hit, Ray};
 pub use traverse::RayStats;

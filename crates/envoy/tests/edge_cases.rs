@@ -10,7 +10,7 @@ mod common;
 use common::*;
 use envoy::intersect::{BruteForce, intersect_watertight};
 use envoy::rays::Pcg32;
-use envoy::{BuildOptions, Hit, Ray, RayStats, TriangleBvh, TriangleMesh, Vec3};
+use envoy::{BuildOptions, Hit, Layout, Ray, RayStats, TriangleBvh, TriangleMesh, Vec3};
 
 /// Builds `mesh` with every option set, checks each tree, and checks each ray against brute
 /// force. Returns the default-options BVH for the caller's own assertions.
@@ -805,11 +805,13 @@ fn one_triangle_mesh() {
     );
     let mut st = RayStats::default();
     bvh.intersect_counted(&r, &mut st);
+    // The binary tree is one leaf; a wide tree is a root node holding that leaf in one slot.
+    let nodes_visited = if bvh.layout() == Layout::Bvh2 { 1 } else { 2 };
     assert_eq!(
         st,
         RayStats {
             rays: 1,
-            nodes_visited: 1,
+            nodes_visited,
             primitives_tested: 1
         }
     );

@@ -5,7 +5,7 @@ use crate::common::{millions_per_s, thread_pool, timed};
 use crate::render::{RenderSettings, Shading, render, write_png};
 use anyhow::Result;
 use envoy::rays::{RayKind, generate_rays};
-use envoy::{BuildOptions, Builder, Hit, TriangleBvh};
+use envoy::{BuildOptions, Builder, Layout, Hit, TriangleBvh};
 use std::path::PathBuf;
 
 /// Detail of the default demo scene (about 400k triangles).
@@ -23,6 +23,9 @@ pub struct Args {
     /// BVH builder (default: the best available).
     #[arg(long, value_parser = super::parse_builder, default_value_t = Builder::best())]
     pub builder: Builder,
+    /// Node layout traversal reads: bvh2, bvh4 or bvh8 (default: the fastest, bvh8).
+    #[arg(long, value_parser = super::parse_layout, default_value_t = Layout::default())]
+    pub layout: Layout,
     /// Threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -43,6 +46,7 @@ impl Default for Args {
             detail: DEFAULT_DETAIL,
             rays: 1_000_000,
             builder: Builder::best(),
+            layout: Layout::default(),
             threads: None,
             out: PathBuf::from("envoy-demo.png"),
             size: 640,
@@ -65,7 +69,7 @@ pub fn run(a: &Args) -> Result<()> {
         pool.current_num_threads()
     );
     pool.install(|| -> Result<()> {
-        let (bvh, build_ms) = timed(|| TriangleBvh::build(&mesh, &BuildOptions::with_builder(a.builder)));
+        let (bvh, build_ms) = timed(|| TriangleBvh::build(&mesh, &BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) }));
         let s = bvh.stats();
         outln!(
             "build {build_ms:.1} ms ({:.2} Mprims/s), SAH cost {:.2}, {} nodes, depth {}, {:.1} MiB\n",

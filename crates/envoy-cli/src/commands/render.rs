@@ -3,7 +3,7 @@
 use crate::common::{load_mesh, thread_pool, timed};
 use crate::render::{RenderSettings, Shading, render, write_png};
 use anyhow::Result;
-use envoy::{BuildOptions, Builder, TriangleBvh};
+use envoy::{BuildOptions, Builder, Layout, TriangleBvh};
 use std::path::PathBuf;
 
 /// Arguments of `envoy render`.
@@ -30,6 +30,9 @@ pub struct Args {
     /// BVH builder (default: the best available).
     #[arg(long, value_parser = super::parse_builder, default_value_t = Builder::best())]
     pub builder: Builder,
+    /// Node layout traversal reads: bvh2, bvh4 or bvh8 (default: the fastest, bvh8).
+    #[arg(long, value_parser = super::parse_layout, default_value_t = Layout::default())]
+    pub layout: Layout,
     /// Threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -49,7 +52,7 @@ pub fn run(a: &Args) -> Result<()> {
         ao_samples: a.ao_samples,
     };
     let ((bvh, build_ms), (img, render_ms)) = pool.install(|| {
-        let b = timed(|| TriangleBvh::build(&mesh, &BuildOptions::with_builder(a.builder)));
+        let b = timed(|| TriangleBvh::build(&mesh, &BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) }));
         let i = timed(|| render(&mesh, &b.0, &settings));
         (b, i)
     });

@@ -3,7 +3,7 @@
 use crate::common::outln;
 use crate::common::{load_mesh, millions_per_s, thread_pool, timed};
 use anyhow::Result;
-use envoy::{BuildOptions, Builder, TriangleBvh};
+use envoy::{BuildOptions, Builder, Layout, TriangleBvh};
 
 /// Arguments of `envoy stats`.
 #[derive(clap::Args)]
@@ -14,6 +14,9 @@ pub struct Args {
     /// BVH builder (default: the best available).
     #[arg(long, value_parser = super::parse_builder, default_value_t = Builder::best())]
     pub builder: Builder,
+    /// Node layout traversal reads: bvh2, bvh4 or bvh8 (default: the fastest, bvh8).
+    #[arg(long, value_parser = super::parse_layout, default_value_t = Layout::default())]
+    pub layout: Layout,
     /// Threads for building (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -27,11 +30,12 @@ pub fn run(a: &Args) -> Result<()> {
     let mesh = load_mesh(&a.mesh)?;
     let pool = thread_pool(a.threads)?;
     let (bvh, build_ms) = pool
-        .install(|| timed(|| TriangleBvh::build(&mesh, &BuildOptions::with_builder(a.builder))));
+        .install(|| timed(|| TriangleBvh::build(&mesh, &BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) })));
     let s = bvh.stats();
     if a.json {
         let v = serde_json::json!({
             "builder": a.builder.name(),
+            "layout": a.layout.name(),
             "triangles": mesh.triangle_count(),
             "threads": pool.current_num_threads(),
             "build_ms": build_ms,

@@ -5,7 +5,7 @@ use crate::common::outln;
 use crate::common::{load_mesh, median, millions_per_s, progress, thread_pool, timed};
 use anyhow::{Result, bail};
 use envoy::intersect::BruteForce;
-use envoy::{BuildOptions, Builder, Hit, Ray, RayStats, TriangleBvh};
+use envoy::{BuildOptions, Builder, Layout, Hit, Ray, RayStats, TriangleBvh};
 use rayon::prelude::*;
 use std::path::PathBuf;
 
@@ -24,6 +24,9 @@ pub struct Args {
     /// BVH builder (default: the best available).
     #[arg(long, value_parser = super::parse_builder, default_value_t = Builder::best())]
     pub builder: Builder,
+    /// Node layout traversal reads: bvh2, bvh4 or bvh8 (default: the fastest, bvh8).
+    #[arg(long, value_parser = super::parse_layout, default_value_t = Layout::default())]
+    pub layout: Layout,
     /// Threads for building and tracing (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -52,7 +55,7 @@ pub fn run(a: &Args) -> Result<()> {
     let mesh = load_mesh(&a.mesh)?;
     let rays: Vec<Ray> = envoy_io::read_records(&a.rays)?;
     let pool = thread_pool(a.threads)?;
-    let options = BuildOptions::with_builder(a.builder);
+    let options = BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) };
     let mut hits = vec![Hit::MISS; rays.len()];
     let trace = |bvh: &TriangleBvh, hits: &mut [Hit]| {
         if a.any_hit {
@@ -106,6 +109,7 @@ pub fn run(a: &Args) -> Result<()> {
     if a.json {
         let mut v = serde_json::json!({
             "builder": a.builder.name(),
+            "layout": a.layout.name(),
             "mesh": a.mesh,
             "triangles": mesh.triangle_count(),
             "rays": rays.len(),

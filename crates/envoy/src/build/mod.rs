@@ -19,7 +19,7 @@ pub mod sah;
 pub use lbvh::LbvhTimings;
 pub use morton::MortonBits;
 
-use crate::bvh::{Bvh2, SahCost};
+use crate::bvh::{Bvh2, Layout, SahCost};
 use envoy_math::Aabb;
 use rayon::prelude::*;
 use std::fmt;
@@ -94,6 +94,9 @@ pub struct BuildOptions {
     pub sah: SahCost,
     /// Morton code length for the LBVH builder.
     pub morton_bits: MortonBits,
+    /// The node layout a [`crate::TriangleBvh`] traces (the builders themselves always make a
+    /// [`Bvh2`]; a wide layout is collapsed from it).
+    pub layout: Layout,
 }
 
 /// The deepest `max_depth` a top-down builder accepts.
@@ -111,6 +114,7 @@ impl Default for BuildOptions {
             max_depth: MAX_DEPTH,
             sah: SahCost::default(),
             morton_bits: MortonBits::default(),
+            layout: Layout::default(),
         }
     }
 }

@@ -3,12 +3,21 @@
 //! Nodes live in one array, root first. An internal node names its first child; the second
 //! child is always the next slot, so both children's boxes sit in one 64-byte line and are
 //! loaded together. A leaf names a contiguous range of the primitive-index array.
+//!
+//! Traversal reads faster from wide trees: [`collapse()`] turns any `Bvh2` into a [`WideBvh`]
+//! (BVH4, BVH8) whose leaves are SIMD triangle packs.
 
+pub mod collapse;
+mod layout;
 mod node;
 mod stats;
+mod wide;
 
+pub use collapse::{CollapseError, CollapseOptions, collapse};
+pub use layout::{Layout, UnknownLayout};
 pub use node::Bvh2Node;
 pub use stats::{BvhStats, SahCost};
+pub use wide::{ChildRef, WideBvh, WideBvhStats, WideNode};
 
 use envoy_math::Aabb;
 

@@ -5,11 +5,15 @@
 //! compiles away; with [`RayStats`] the kernel reports nodes visited and primitives tested.
 
 mod bvh2_stack;
+mod wide_stack;
 
 pub(crate) use bvh2_stack::traverse_bvh2;
+pub(crate) use wide_stack::traverse_wide;
 
 /// Where a traversal reports its work. `()` ignores everything at no cost.
 pub trait Counters {
+    /// One ray query started.
+    fn ray_traced(&mut self) {}
     /// One node entered (its box was hit and its children or primitives are examined next).
     fn node_visited(&mut self) {}
     /// `n` primitives tested against the ray.
@@ -32,6 +36,10 @@ pub struct RayStats {
 }
 
 impl Counters for RayStats {
+    #[inline(always)]
+    fn ray_traced(&mut self) {
+        self.rays += 1;
+    }
     #[inline(always)]
     fn node_visited(&mut self) {
         self.nodes_visited += 1;
@@ -69,4 +77,10 @@ pub(crate) trait LeafQuery {
     fn tmax(&self) -> f32;
     /// Tests the primitives in slots `first..first + count`; true when one was hit.
     fn leaf(&mut self, first: u32, count: u32) -> bool;
+    /// How many primitives `leaf(first, count)` tests (for [`Counters`]; only called when
+    /// counting, and free otherwise once inlined).
+    fn leaf_primitives(&self, first: u32, count: u32) -> u32 {
+        let _ = first;
+        count
+    }
 }

@@ -5,7 +5,7 @@
 
 use envoy::bvh::Bvh2;
 use envoy::intersect::{BruteForce, intersect_watertight};
-use envoy::{Aabb, BuildOptions, Builder, Hit, Ray, TriangleBvh, TriangleMesh, Vec3};
+use envoy::{Aabb, BuildOptions, Builder, Hit, Layout, Ray, TriangleBvh, TriangleMesh, Vec3};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Relative tolerance on `t` between the BVH and the oracle.
@@ -349,15 +349,29 @@ pub fn option_variants() -> Vec<BuildOptions> {
         .collect()
 }
 
-/// The option sets of [`option_variants`] for one builder.
+/// The option sets of [`option_variants`] for one builder: the defaults in every layout, and
+/// limit and cost variants spread over the layouts in turn.
 pub fn option_variants_for(builder: Builder) -> Vec<BuildOptions> {
     let d = BuildOptions::with_builder(builder);
+    let mut all: Vec<BuildOptions> = Layout::ALL
+        .iter()
+        .map(|&layout| BuildOptions { layout, ..d })
+        .collect();
+    for (i, o) in limit_variants(d).into_iter().enumerate() {
+        all.push(BuildOptions {
+            layout: Layout::ALL[i % Layout::ALL.len()],
+            ..o
+        });
+    }
+    all
+}
+
+fn limit_variants(d: BuildOptions) -> Vec<BuildOptions> {
     let mut cheap_trav = d;
     cheap_trav.sah.traversal = 0.0;
     let mut dear_trav = d;
     dear_trav.sah.traversal = 20.0;
     vec![
-        d,
         BuildOptions {
             max_leaf_size: 1,
             ..d

@@ -1,31 +1,46 @@
 //! [`TriangleBvh`]: a BVH over a triangle mesh, ready for ray queries.
 
+mod wide;
+
 use crate::build::{BuildOptions, BuildScratch, build_bvh2_into};
-use crate::bvh::{Bvh2, BvhStats};
+use crate::bvh::{Bvh2, BvhStats, CollapseOptions, Layout, WideBvhStats};
 use crate::intersect::WatertightRay;
 use crate::traverse::{Counters, LeafQuery, RayStats, traverse_bvh2};
 use crate::{Hit, Ray, TriangleMesh};
-use envoy_math::{Aabb, Vec3};
+use envoy_math::{Aabb, AvailableIsa, Vec3};
+use wide::WideTriangles;
 use rayon::prelude::*;
 
 /// Rays per rayon task in the batch queries: large enough to amortise scheduling, small
 /// enough to balance two cores on uneven rays.
 const RAYS_PER_TASK: usize = 256;
 
-/// A triangle mesh's BVH together with the triangles copied into leaf order.
+/// A triangle mesh's BVH, in the node layout chosen by [`BuildOptions::layout`], together with
+/// the triangles copied into leaf order.
 ///
-/// Leaves then read their triangles from consecutive memory, with no index indirection; the
-/// copy costs 36 bytes per triangle. Hits report the caller's original triangle index.
+/// Leaves then read their triangles from consecutive memory, with no index indirection: for
+/// the binary layout one triangle at a time (36 bytes each), for the wide layouts (the default
+/// [`Layout::Bvh8`]) as SIMD packs of four (48 bytes each). Hits report the caller's original
+/// triangle index.
 ///
 /// For a scene that changes every frame, [`TriangleBvh::rebuild`] builds again into the same
 /// memory (the tree, the triangle copy and the builder's working buffers are all reused).
 #[derive(Debug)]
 pub struct TriangleBvh {
     bvh: Bvh2,
-    /// `tris[k]` is triangle `bvh.prim_indices[k]`.
-    tris: Vec<[Vec3; 3]>,
+    storage: Storage,
     options: BuildOptions,
+    isa: AvailableIsa,
     scratch: BuildScratch,
+}
+
+/// What traversal reads, per layout.
+#[derive(Clone, Debug)]
+enum Storage {
+    /// The binary tree; `tris[k]` is triangle `bvh.prim_indices[k]`.
+    Bvh2 { tris: Vec<[Vec3; 3]> },
+    Bvh4(WideTriangles<4, 4>),
+    Bvh8(WideTriangles<8, 4>),
 }
 
 impl Clone for TriangleBvh {
@@ -33,8 +48,9 @@ impl Clone for TriangleBvh {
     fn clone(&self) -> Self {
         Self {
             bvh: self.bvh.clone(),
-            tris: self.tris.clone(),
+            storage: self.storage.clone(),
             options: self.options,
+            isa: self.isa,
             scratch: BuildScratch::default(),
         }
     }
@@ -44,11 +60,15 @@ impl TriangleBvh {
     /// Builds a BVH over `mesh` with `options`, on the current rayon pool (call inside
     /// [`rayon::ThreadPool::install`] to choose the thread count). Triangles that cannot be hit
     /// (a NaN or infinite vertex, or zero area: see [`TriangleMesh::is_hittable`]) are left out.
+    ///
+    /// Queries use the best instruction set the CPU has, or the one named by the `ENVOY_ISA`
+    /// environment variable ([`AvailableIsa::from_env`]); see [`TriangleBvh::set_isa`].
     pub fn build(mesh: &TriangleMesh<'_>, options: &BuildOptions) -> Self {
         let mut bvh = Self {
             bvh: Bvh2::empty(),
-            tris: Vec::new(),
+            storage: Storage::Bvh2 { tris: Vec::new() },
             options: *options,
+            isa: AvailableIsa::from_env(),
             scratch: BuildScratch::default(),
         };
         bvh.rebuild(mesh);
@@ -72,12 +92,37 @@ impl TriangleBvh {
             .collect_into_vec(&mut boxes);
         build_bvh2_into(&boxes, &self.options, &mut self.scratch, &mut self.bvh);
         self.scratch.boxes = boxes;
-        self.bvh
-            .prim_indices
-            .par_iter()
-            .with_min_len(1 << 12)
-            .map(|&i| mesh.triangle(i as usize))
-            .collect_into_vec(&mut self.tris);
+        let collapse = CollapseOptions::for_pack_width(4);
+        let wide = match self.options.layout {
+            Layout::Bvh2 => None,
+            Layout::Bvh4 => WideTriangles::new(&self.bvh, mesh, &collapse)
+                .ok()
+                .map(Storage::Bvh4),
+            Layout::Bvh8 => WideTriangles::new(&self.bvh, mesh, &collapse)
+                .ok()
+                .map(Storage::Bvh8),
+        };
+        self.storage = match wide {
+            Some(w) => w,
+            // The binary layout, also the fallback for a tree too large for the wide layouts'
+            // 32-bit child references.
+            None => {
+                let mut tris = match std::mem::replace(
+                    &mut self.storage,
+                    Storage::Bvh2 { tris: Vec::new() },
+                ) {
+                    Storage::Bvh2 { tris } => tris,
+                    _ => Vec::new(),
+                };
+                self.bvh
+                    .prim_indices
+                    .par_iter()
+                    .with_min_len(1 << 12)
+                    .map(|&i| mesh.triangle(i as usize))
+                    .collect_into_vec(&mut tris);
+                Storage::Bvh2 { tris }
+            }
+        };
     }
 
     /// Frees the builder's working buffers (about 100 bytes per triangle) that are kept for
@@ -86,7 +131,7 @@ impl TriangleBvh {
         self.scratch = BuildScratch::default();
     }
 
-    /// The tree.
+    /// The binary tree the builder made (the wide layouts are collapsed from it).
     pub fn bvh(&self) -> &Bvh2 {
         &self.bvh
     }
@@ -96,9 +141,39 @@ impl TriangleBvh {
         &self.options
     }
 
+    /// The layout queries read: [`BuildOptions::layout`], or [`Layout::Bvh2`] where the tree
+    /// was too large for a wide layout.
+    pub fn layout(&self) -> Layout {
+        match self.storage {
+            Storage::Bvh2 { .. } => Layout::Bvh2,
+            Storage::Bvh4(_) => Layout::Bvh4,
+            Storage::Bvh8(_) => Layout::Bvh8,
+        }
+    }
+
+    /// The wide tree's shape, for the wide layouts.
+    pub fn wide_stats(&self) -> Option<WideBvhStats> {
+        match &self.storage {
+            Storage::Bvh2 { .. } => None,
+            Storage::Bvh4(w) => Some(w.tree.stats()),
+            Storage::Bvh8(w) => Some(w.tree.stats()),
+        }
+    }
+
+    /// The instruction set queries run with.
+    pub fn isa(&self) -> AvailableIsa {
+        self.isa
+    }
+
+    /// Makes queries run with `isa` (e.g. [`AvailableIsa::scalar`] to test the portable path).
+    /// Results are the same on every ISA.
+    pub fn set_isa(&mut self, isa: AvailableIsa) {
+        self.isa = isa;
+    }
+
     /// Triangles in the tree (those that cannot be hit are not).
     pub fn triangle_count(&self) -> usize {
-        self.tris.len()
+        self.bvh.prim_indices.len()
     }
 
     /// Bounds of every triangle in the tree.
@@ -106,103 +181,124 @@ impl TriangleBvh {
         self.bvh.bounds()
     }
 
-    /// Tree statistics; `memory_bytes` includes the leaf-ordered triangle copy.
+    /// Statistics of the binary tree; `memory_bytes` is what queries read: for the binary
+    /// layout its nodes, index array and triangle copy; for a wide layout its nodes and packs.
     pub fn stats(&self) -> BvhStats {
         let mut s = self.bvh.stats();
-        s.memory_bytes += std::mem::size_of_val(self.tris.as_slice());
+        s.memory_bytes = match &self.storage {
+            Storage::Bvh2 { tris } => s.memory_bytes + std::mem::size_of_val(tris.as_slice()),
+            Storage::Bvh4(w) => w.memory_bytes(),
+            Storage::Bvh8(w) => w.memory_bytes(),
+        };
         s
     }
 
     /// The closest hit along `ray` within `[tmin, tmax]`, or `None`.
     #[inline]
     pub fn intersect(&self, ray: &Ray) -> Option<Hit> {
-        self.closest(ray, &mut ())
+        self.query_one::<false, _>(ray, &mut ())
     }
 
     /// As [`TriangleBvh::intersect`], adding the work done to `stats`.
     pub fn intersect_counted(&self, ray: &Ray, stats: &mut RayStats) -> Option<Hit> {
-        stats.rays += 1;
-        self.closest(ray, stats)
+        self.query_one::<false, _>(ray, stats)
     }
 
     /// Some hit along `ray` within `[tmin, tmax]` (the first found, not the closest), or `None`.
     #[inline]
     pub fn intersect_any(&self, ray: &Ray) -> Option<Hit> {
-        self.any(ray, &mut ())
+        self.query_one::<true, _>(ray, &mut ())
     }
 
     /// True when anything lies along `ray` within `[tmin, tmax]`: the shadow-ray query.
     #[inline]
     pub fn occluded(&self, ray: &Ray) -> bool {
-        self.any(ray, &mut ()).is_some()
+        self.intersect_any(ray).is_some()
     }
 
     /// As [`TriangleBvh::intersect_any`], adding the work done to `stats`.
     pub fn intersect_any_counted(&self, ray: &Ray, stats: &mut RayStats) -> Option<Hit> {
-        stats.rays += 1;
-        self.any(ray, stats)
+        self.query_one::<true, _>(ray, stats)
     }
 
     /// Closest hits for many rays, in parallel on the current rayon pool. `hits[i]` receives
     /// ray `i`'s hit or [`Hit::MISS`]. Panics if the slices differ in length.
     pub fn intersect_batch(&self, rays: &[Ray], hits: &mut [Hit]) {
-        self.batch(rays, hits, |r, _| Hit::from_option(self.intersect(r)));
+        self.batch::<false, ()>(rays, hits);
     }
 
     /// As [`TriangleBvh::intersect_batch`], returning the work done.
     pub fn intersect_batch_counted(&self, rays: &[Ray], hits: &mut [Hit]) -> RayStats {
-        self.batch(rays, hits, |r, s| {
-            Hit::from_option(self.intersect_counted(r, s))
-        })
+        self.batch::<false, RayStats>(rays, hits)
     }
 
     /// Any-hit queries for many rays in parallel; `hits[i]` is some hit of ray `i` or
     /// [`Hit::MISS`]. Panics if the slices differ in length.
     pub fn intersect_any_batch(&self, rays: &[Ray], hits: &mut [Hit]) {
-        self.batch(rays, hits, |r, _| Hit::from_option(self.intersect_any(r)));
+        self.batch::<true, ()>(rays, hits);
     }
 
     /// As [`TriangleBvh::intersect_any_batch`], returning the work done.
     pub fn intersect_any_batch_counted(&self, rays: &[Ray], hits: &mut [Hit]) -> RayStats {
-        self.batch(rays, hits, |r, s| {
-            Hit::from_option(self.intersect_any_counted(r, s))
-        })
+        self.batch::<true, RayStats>(rays, hits)
     }
 
-    fn batch<F>(&self, rays: &[Ray], hits: &mut [Hit], f: F) -> RayStats
+    /// Rays in parallel, `RAYS_PER_TASK` per task, each task with its own counters `C`
+    /// (`()` for none, or [`RayStats`]), summed at the end.
+    fn batch<const ANY: bool, C>(&self, rays: &[Ray], hits: &mut [Hit]) -> RayStats
     where
-        F: Fn(&Ray, &mut RayStats) -> Hit + Sync,
+        C: Counters + Default + Send + IntoStats,
     {
         assert_eq!(rays.len(), hits.len(), "one hit slot per ray");
         rays.par_chunks(RAYS_PER_TASK)
             .zip(hits.par_chunks_mut(RAYS_PER_TASK))
             .map(|(rays, hits)| {
-                let mut stats = RayStats::default();
-                for (r, h) in rays.iter().zip(hits) {
-                    *h = f(r, &mut stats);
-                }
-                stats
+                let mut counters = C::default();
+                self.query_chunk::<ANY, C>(rays, hits, &mut counters);
+                counters.into_stats()
             })
             .reduce(RayStats::default, RayStats::merge)
     }
 
     #[inline(always)]
-    fn closest<C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
-        self.query::<false, C>(ray, counters)
+    fn query_one<const ANY: bool, C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
+        let mut hit = [Hit::MISS];
+        self.query_chunk::<ANY, C>(std::slice::from_ref(ray), &mut hit, counters);
+        hit[0].to_option()
+    }
+
+    /// Every query ends here: `rays` into `hits`, in the stored layout.
+    #[inline(always)]
+    fn query_chunk<const ANY: bool, C: Counters>(
+        &self,
+        rays: &[Ray],
+        hits: &mut [Hit],
+        counters: &mut C,
+    ) {
+        match &self.storage {
+            Storage::Bvh2 { tris } => {
+                for (ray, hit) in rays.iter().zip(hits) {
+                    *hit = Hit::from_option(self.query_bvh2::<ANY, C>(tris, ray, counters));
+                }
+            }
+            Storage::Bvh4(w) => w.query_chunk::<ANY, C>(self.isa, rays, hits, counters),
+            Storage::Bvh8(w) => w.query_chunk::<ANY, C>(self.isa, rays, hits, counters),
+        }
     }
 
     #[inline(always)]
-    fn any<C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
-        self.query::<true, C>(ray, counters)
-    }
-
-    #[inline(always)]
-    fn query<const ANY: bool, C: Counters>(&self, ray: &Ray, counters: &mut C) -> Option<Hit> {
+    fn query_bvh2<const ANY: bool, C: Counters>(
+        &self,
+        tris: &[[Vec3; 3]],
+        ray: &Ray,
+        counters: &mut C,
+    ) -> Option<Hit> {
+        counters.ray_traced();
         if !ray.is_valid() {
             return None;
         }
         let mut q = TriangleQuery::<ANY> {
-            tris: &self.tris,
+            tris,
             ids: &self.bvh.prim_indices,
             ray: WatertightRay::new(ray),
             tmin: ray.tmin,
@@ -211,6 +307,23 @@ impl TriangleBvh {
         };
         traverse_bvh2(&self.bvh.nodes, ray, &mut q, counters);
         q.hit
+    }
+}
+
+/// Counters a batch can sum.
+trait IntoStats {
+    fn into_stats(self) -> RayStats;
+}
+
+impl IntoStats for () {
+    fn into_stats(self) -> RayStats {
+        RayStats::default()
+    }
+}
+
+impl IntoStats for RayStats {
+    fn into_stats(self) -> RayStats {
+        self
     }
 }
 
@@ -273,7 +386,7 @@ mod tests {
                 let fresh = TriangleBvh::build(m, &opts);
                 assert_eq!(bvh.bvh.nodes, fresh.bvh.nodes, "{builder}");
                 assert_eq!(bvh.bvh.prim_indices, fresh.bvh.prim_indices, "{builder}");
-                assert_eq!(bvh.tris, fresh.tris, "{builder}");
+                assert_eq!(bvh.layout(), fresh.layout(), "{builder}");
             }
             bvh.rebuild(&TriangleMesh::empty());
             assert!(bvh.bvh().is_empty() && bvh.triangle_count() == 0);

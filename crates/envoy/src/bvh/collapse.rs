@@ -1,0 +1,360 @@
+//! Collapsing a [`Bvh2`] into a [`WideBvh`] by SAH, with leaves of primitive packs.
+//!
+//! Not greedily by level: the wide tree is chosen by dynamic programming over the binary one,
+//! after Ylitie, Karras & Laine, "Efficient Incoherent Ray Traversal on GPUs Through Compressed
+//! Wide BVHs" (HPG 2017, §4.1). For every binary node `n` and every `i` in `1..=W`, `cost(n, i)`
+//! is the least SAH cost of covering `n`'s subtree with at most `i` subtrees that hang from
+//! slots of the parent wide node:
+//!
+//! ```text
+//! cost(n, 1)  = min( leaf(n),  A(n)·C_node + dist(n, W) )
+//! cost(n, i)  = min( cost(n, i−1), dist(n, i) )                       (i ≥ 2)
+//! dist(n, j)  = min over k in 1..j of  cost(left, k) + cost(right, j−k)
+//! leaf(n)     = A(n) · C_pack · ⌈prims(n) / P⌉     (∞ above the leaf-size limit)
+//! ```
+//!
+//! where `A` is surface area, `C_node` the cost of one wide node's box test and `C_pack` the
+//! cost of one `P`-wide triangle pack test. Leaves pack their primitives densely, `P` at a time,
+//! even when they come from several binary leaves, which is why `leaf` counts packs and not
+//! primitives. The binary tree's own leaves can only be kept whole; a leaf too large for one
+//! wide leaf (more than [`ChildRef::MAX_LEAF_PACKS`] packs) becomes a small subtree of wide
+//! nodes whose slots share the leaf's box.
+
+use super::wide::{ChildRef, WideBvh, WideNode};
+use super::{Bvh2, Bvh2Node};
+use envoy_math::Aabb;
+
+/// The constants of the collapse's cost model and its leaf-size limit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CollapseOptions {
+    /// Primitives per pack (`P`): the triangle kernel's width.
+    pub pack_width: usize,
+    /// Largest leaf the collapse makes by merging binary subtrees, in packs
+    /// (at most [`ChildRef::MAX_LEAF_PACKS`]).
+    pub max_leaf_packs: u32,
+    /// Cost of testing a ray against one wide node's boxes.
+    pub node_cost: f32,
+    /// Cost of testing a ray against one pack of triangles.
+    pub pack_cost: f32,
+}
+
+impl CollapseOptions {
+    /// Defaults for packs of `pack_width` triangles: leaves of up to 4 packs, and a pack test
+    /// costed at 1.2 node tests (the ratio measured for the watertight kernel on 4-wide packs
+    /// against 8-wide box tests on AVX2).
+    pub fn for_pack_width(pack_width: usize) -> Self {
+        Self {
+            pack_width: pack_width.max(1),
+            max_leaf_packs: 4,
+            node_cost: 1.0,
+            pack_cost: 1.2,
+        }
+    }
+}
+
+/// Why a tree could not be collapsed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CollapseError {
+    /// The wide tree would need more packs or nodes than its 32-bit child references address.
+    #[error("the tree is too large for the wide layout ({0} packs; at most {max})", max = ChildRef::MAX_PACKS)]
+    TooLarge(usize),
+}
+
+/// Per binary node: the DP table.
+#[derive(Clone, Copy)]
+struct Entry<const W: usize> {
+    /// `cost[i − 1]` = cost(n, i).
+    cost: [f32; W],
+    /// `split[0]`: 0 when `n` is best a leaf, else `k`, the slots its left child gets when it
+    /// is a wide node. `split[i − 1]` for `i ≥ 2`: 0 when `i − 1` slots do as well, else the `k`
+    /// of the best `dist(n, i)`.
+    split: [u8; W],
+    /// Primitives below `n`.
+    prims: u32,
+}
+
+/// Collapses `bvh` into a `W`-wide tree whose leaves hold packs of `options.pack_width`
+/// primitives. Primitive ids in the packs are `bvh.prim_indices` entries.
+pub fn collapse<const W: usize>(
+    bvh: &Bvh2,
+    options: &CollapseOptions,
+) -> Result<WideBvh<W>, CollapseError> {
+    assert!((2..=8).contains(&W), "wide nodes have 2 to 8 slots");
+    let p = options.pack_width.max(1);
+    let mut out = WideBvh {
+        nodes: Vec::new(),
+        pack_width: p,
+        pack_prims: Vec::new(),
+        bounds: bvh.bounds(),
+    };
+    if bvh.is_empty() {
+        return Ok(out);
+    }
+    let packs_upper_bound = bvh
+        .nodes
+        .iter()
+        .filter(|n| n.is_leaf())
+        .map(|n| n.count as usize)
+        .sum::<usize>()
+        .div_ceil(p)
+        + bvh.nodes.len();
+    if packs_upper_bound >= ChildRef::MAX_PACKS as usize {
+        return Err(CollapseError::TooLarge(packs_upper_bound));
+    }
+    let table = solve::<W>(bvh, options);
+    let mut emit = Emitter {
+        bvh,
+        table: &table,
+        p,
+        out: &mut out,
+        prims: Vec::new(),
+    };
+    let root = &bvh.nodes[0];
+    if table[0].split[0] == 0 {
+        // The whole tree is one leaf: a root node with one slot.
+        emit.out.nodes.push(WideNode::EMPTY);
+        let leaf = emit.leaf(0);
+        emit.out.nodes[0].set_child(0, &root.bounds, leaf);
+    } else {
+        emit.internal(0);
+    }
+    Ok(out)
+}
+
+/// Fills the DP table bottom-up (children before parents, by an explicit post-order walk: the
+/// binary layout does not promise that children follow their parent).
+fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Entry<W>> {
+    let p = o.pack_width.max(1) as u32;
+    let max_leaf_prims = o.max_leaf_packs.clamp(1, ChildRef::MAX_LEAF_PACKS) * p;
+    let mut table = vec![
+        Entry {
+            cost: [0.0; W],
+            split: [0; W],
+            prims: 0,
+        };
+        bvh.nodes.len()
+    ];
+    let mut stack = vec![(0u32, false)];
+    while let Some((i, children_done)) = stack.pop() {
+        let n: &Bvh2Node = &bvh.nodes[i as usize];
+        let area = n.bounds.half_area();
+        if n.is_leaf() {
+            let packs = n.count.div_ceil(p);
+            table[i as usize] = Entry {
+                cost: [area * o.pack_cost * packs as f32; W],
+                split: [0; W],
+                prims: n.count,
+            };
+            continue;
+        }
+        if !children_done {
+            stack.push((i, true));
+            stack.push((n.first, false));
+            stack.push((n.first + 1, false));
+            continue;
+        }
+        let (l, r) = (&table[n.first as usize], &table[n.first as usize + 1]);
+        let prims = l.prims + r.prims;
+        // dist(n, j) for j = 2..=W.
+        let mut dist = [f32::INFINITY; W];
+        let mut dist_k = [0u8; W];
+        for j in 2..=W {
+            for k in 1..j {
+                let c = l.cost[k - 1] + r.cost[j - k - 1];
+                if c < dist[j - 1] {
+                    dist[j - 1] = c;
+                    dist_k[j - 1] = k as u8;
+                }
+            }
+        }
+        let mut e = Entry {
+            cost: [0.0; W],
+            split: [0; W],
+            prims,
+        };
+        let internal = area * o.node_cost + dist[W - 1];
+        let leaf = if prims <= max_leaf_prims {
+            area * o.pack_cost * prims.div_ceil(p) as f32
+        } else {
+            f32::INFINITY
+        };
+        if leaf <= internal {
+            e.cost[0] = leaf;
+        } else {
+            e.cost[0] = internal;
+            e.split[0] = dist_k[W - 1];
+        }
+        for i in 2..=W {
+            if dist[i - 1] < e.cost[i - 2] {
+                e.cost[i - 1] = dist[i - 1];
+                e.split[i - 1] = dist_k[i - 1];
+            } else {
+                e.cost[i - 1] = e.cost[i - 2];
+            }
+        }
+        table[i as usize] = e;
+    }
+    table
+}
+
+/// Writes the wide tree chosen by the table, nodes in depth-first pre-order so a subtree's
+/// nodes and packs are contiguous.
+struct Emitter<'a, const W: usize> {
+    bvh: &'a Bvh2,
+    table: &'a [Entry<W>],
+    p: usize,
+    out: &'a mut WideBvh<W>,
+    /// Scratch: the primitives of the leaf being emitted.
+    prims: Vec<u32>,
+}
+
+impl<const W: usize> Emitter<'_, W> {
+    /// Emits binary node `n` as a wide node (its table says internal); returns its index.
+    fn internal(&mut self, n: u32) -> u32 {
+        let node = &self.bvh.nodes[n as usize];
+        let k = self.table[n as usize].split[0] as usize;
+        let mut slots = Vec::with_capacity(W);
+        self.gather(node.first, k, &mut slots);
+        self.gather(node.first + 1, W - k, &mut slots);
+        let index = self.out.nodes.len() as u32;
+        self.out.nodes.push(WideNode::EMPTY);
+        for (s, &c) in slots.iter().enumerate() {
+            let child = &self.bvh.nodes[c as usize];
+            let r = if self.table[c as usize].split[0] == 0 {
+                self.leaf(c)
+            } else {
+                ChildRef::node(self.internal(c))
+            };
+            self.out.nodes[index as usize].set_child(s, &child.bounds, r);
+        }
+        index
+    }
+
+    /// The binary nodes that fill `m` slots for subtree `n`, per the table.
+    fn gather(&self, n: u32, mut m: usize, slots: &mut Vec<u32>) {
+        let e = &self.table[n as usize];
+        while m > 1 && e.split[m - 1] == 0 {
+            m -= 1;
+        }
+        if m == 1 {
+            slots.push(n);
+        } else {
+            let k = e.split[m - 1] as usize;
+            let first = self.bvh.nodes[n as usize].first;
+            self.gather(first, k, slots);
+            self.gather(first + 1, m - k, slots);
+        }
+    }
+
+    /// Emits every primitive below binary node `n` as one leaf (or, past the leaf-size limit,
+    /// as a subtree of wide nodes over chunks of the leaf).
+    fn leaf(&mut self, n: u32) -> ChildRef {
+        self.prims.clear();
+        let mut stack = vec![n];
+        while let Some(i) = stack.pop() {
+            let node = &self.bvh.nodes[i as usize];
+            if node.is_leaf() {
+                let range = node.first as usize..(node.first + node.count) as usize;
+                self.prims.extend_from_slice(&self.bvh.prim_indices[range]);
+            } else {
+                stack.push(node.first + 1);
+                stack.push(node.first);
+            }
+        }
+        let first_pack = self.out.pack_count() as u32;
+        let packs = self.prims.len().div_ceil(self.p);
+        for chunk in self.prims.chunks(self.p) {
+            self.out.pack_prims.extend_from_slice(chunk);
+            self.out
+                .pack_prims
+                .extend(std::iter::repeat_n(u32::MAX, self.p - chunk.len()));
+        }
+        let bounds = self.bvh.nodes[n as usize].bounds;
+        self.pack_run(first_pack, packs as u32, &bounds)
+    }
+
+    /// A reference to packs `first..first + count`: a leaf when they fit in one, else a wide
+    /// node (or a tree of them) over leaves of at most [`ChildRef::MAX_LEAF_PACKS`] packs, all
+    /// with box `bounds`.
+    fn pack_run(&mut self, first: u32, count: u32, bounds: &Aabb) -> ChildRef {
+        if count <= ChildRef::MAX_LEAF_PACKS {
+            return ChildRef::leaf(first, count);
+        }
+        let index = self.out.nodes.len();
+        self.out.nodes.push(WideNode::EMPTY);
+        let per_slot = count.div_ceil(W as u32);
+        let mut start = first;
+        let mut s = 0;
+        while start < first + count {
+            let n = per_slot.min(first + count - start);
+            let r = self.pack_run(start, n, bounds);
+            self.out.nodes[index].set_child(s, bounds, r);
+            start += n;
+            s += 1;
+        }
+        ChildRef::node(index as u32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::build::test_support::random_boxes;
+    use crate::build::{BuildOptions, Builder, build_bvh2};
+
+    fn check<const W: usize>(boxes: &[Aabb], opts: &BuildOptions, co: &CollapseOptions) {
+        let bvh = build_bvh2(boxes, opts);
+        let wide = collapse::<W>(&bvh, co).unwrap();
+        wide.validate(Some(boxes)).unwrap();
+        let s = wide.stats();
+        let hittable = boxes.iter().filter(|b| b.is_valid()).count();
+        assert_eq!(s.primitives, hittable);
+    }
+
+    #[test]
+    fn collapsed_trees_are_valid_for_every_builder_and_width() {
+        for n in [0, 1, 2, 3, 7, 9, 100, 2000] {
+            let boxes = random_boxes(n, 7);
+            for &b in Builder::ALL {
+                for leaf in [1, 4, 8] {
+                    let opts = BuildOptions {
+                        max_leaf_size: leaf,
+                        ..BuildOptions::with_builder(b)
+                    };
+                    for pw in [1, 4, 8] {
+                        let co = CollapseOptions::for_pack_width(pw);
+                        check::<8>(&boxes, &opts, &co);
+                        check::<4>(&boxes, &opts, &co);
+                        check::<2>(&boxes, &opts, &co);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn oversized_binary_leaves_become_subtrees() {
+        // max_depth 1: the whole tree is one leaf of 5000 primitives (1250 packs of 4).
+        let boxes = random_boxes(5000, 3);
+        let opts = BuildOptions {
+            max_depth: 1,
+            max_leaf_size: 10_000,
+            ..BuildOptions::default()
+        };
+        let co = CollapseOptions::for_pack_width(4);
+        check::<8>(&boxes, &opts, &co);
+        check::<4>(&boxes, &opts, &co);
+    }
+
+    #[test]
+    fn wide_trees_cost_no_more_nodes_than_needed() {
+        let boxes = random_boxes(10_000, 11);
+        let bvh = build_bvh2(&boxes, &BuildOptions::default());
+        let wide = collapse::<8>(&bvh, &CollapseOptions::for_pack_width(4)).unwrap();
+        let s = wide.stats();
+        // A full 8-ary tree has about n/(8·leaf) nodes; the collapse must be far below the
+        // binary node count and use most slots.
+        assert!(s.nodes * 4 < bvh.nodes.len(), "{s:?}");
+        assert!(s.mean_children > 4.0, "{s:?}");
+    }
+}

@@ -1,0 +1,320 @@
+//! [`WideBvh`]: a BVH whose nodes have up to `W` children (BVH4, BVH8), boxes stored SoA.
+//!
+//! A wide node keeps its children's boxes as six rows of `W` floats (`min x`, `min y`, `min z`,
+//! `max x`, `max y`, `max z`), so one ray is tested against all `W` boxes with one SIMD
+//! operation per row (the layout of Embree's `BVH4`/`BVH8` and of Wald et al., "Getting Rid of
+//! Packets", 2008). Unused slots hold the empty box (`min = +inf`, `max = -inf`), which no ray
+//! enters, so traversal needs no per-slot validity mask.
+//!
+//! Leaves are not nodes: a child slot refers either to another node or to a run of triangle
+//! packs ([`ChildRef`]). Pack `k` holds the primitives `pack_prims[k·P .. k·P + P]`
+//! (`u32::MAX` marks padding), where `P` is the pack width chosen at collapse time. The tree is
+//! made from any [`super::Bvh2`] by [`super::collapse`].
+
+use envoy_math::Aabb;
+
+/// A reference from a wide node's slot to what is below it: a node, a leaf (a run of packs),
+/// or nothing.
+///
+/// Encoded in 32 bits so a traversal stack entry stays 8 bytes with its distance: bit 31 set
+/// marks a leaf, whose bits 27–30 hold the pack count minus one and bits 0–26 the first pack.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(transparent)]
+pub struct ChildRef(pub u32);
+
+impl ChildRef {
+    /// The most packs one leaf holds.
+    pub const MAX_LEAF_PACKS: u32 = 16;
+    /// The most packs a tree can address (the first-pack field's range).
+    pub const MAX_PACKS: u32 = 1 << 27;
+    /// The most nodes a tree can address.
+    pub const MAX_NODES: u32 = 1 << 31;
+    /// An unused slot.
+    pub const EMPTY: ChildRef = ChildRef(u32::MAX);
+
+    const LEAF_BIT: u32 = 1 << 31;
+    const COUNT_SHIFT: u32 = 27;
+    const FIRST_MASK: u32 = (1 << 27) - 1;
+
+    /// A reference to node `index` (`index < MAX_NODES`).
+    #[inline]
+    pub fn node(index: u32) -> Self {
+        debug_assert!(index < Self::MAX_NODES);
+        ChildRef(index)
+    }
+
+    /// A leaf of `count` packs starting at pack `first` (`1 ≤ count ≤ MAX_LEAF_PACKS`,
+    /// `first + count ≤ MAX_PACKS`).
+    #[inline]
+    pub fn leaf(first: u32, count: u32) -> Self {
+        debug_assert!((1..=Self::MAX_LEAF_PACKS).contains(&count));
+        debug_assert!(first < Self::MAX_PACKS);
+        ChildRef(Self::LEAF_BIT | ((count - 1) << Self::COUNT_SHIFT) | first)
+    }
+
+    /// True for a leaf (an [`ChildRef::EMPTY`] slot also has the leaf bit; it is never
+    /// reached because its box is empty).
+    #[inline(always)]
+    pub fn is_leaf(self) -> bool {
+        self.0 & Self::LEAF_BIT != 0
+    }
+
+    /// For a node reference, the node's index.
+    #[inline(always)]
+    pub fn index(self) -> usize {
+        self.0 as usize
+    }
+
+    /// For a leaf, its first pack and its pack count.
+    #[inline(always)]
+    pub fn packs(self) -> (usize, usize) {
+        (
+            (self.0 & Self::FIRST_MASK) as usize,
+            (((self.0 >> Self::COUNT_SHIFT) & 0xF) + 1) as usize,
+        )
+    }
+}
+
+/// One node of a [`WideBvh`]: up to `W` children's boxes, SoA, and their references.
+///
+/// `bounds[0]` holds the rows `min x`, `min y`, `min z`; `bounds[1]` the rows `max x`, `max y`,
+/// `max z`. A ray picks, per axis, the row it enters by (`min` for a positive direction) with an
+/// index instead of a branch. For `W = 8` the node is 224 bytes, padded to 256 (four cache
+/// lines); for `W = 4`, 112 padded to 128.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(C, align(64))]
+pub struct WideNode<const W: usize> {
+    /// `bounds[side][axis][slot]`: side 0 = min corner, 1 = max corner.
+    pub bounds: [[[f32; W]; 3]; 2],
+    /// What each slot refers to.
+    pub children: [ChildRef; W],
+}
+
+impl<const W: usize> WideNode<W> {
+    /// A node with every slot empty.
+    pub const EMPTY: Self = Self {
+        bounds: [[[f32::INFINITY; W]; 3], [[f32::NEG_INFINITY; W]; 3]],
+        children: [ChildRef::EMPTY; W],
+    };
+
+    /// Slot `i`'s box.
+    #[inline]
+    pub fn child_bounds(&self, i: usize) -> Aabb {
+        let b = &self.bounds;
+        Aabb::new(
+            envoy_math::Vec3::new(b[0][0][i], b[0][1][i], b[0][2][i]),
+            envoy_math::Vec3::new(b[1][0][i], b[1][1][i], b[1][2][i]),
+        )
+    }
+
+    /// Puts `child` with box `bounds` in slot `i`.
+    #[inline]
+    pub fn set_child(&mut self, i: usize, bounds: &Aabb, child: ChildRef) {
+        let (lo, hi) = (bounds.min.to_array(), bounds.max.to_array());
+        for a in 0..3 {
+            self.bounds[0][a][i] = lo[a];
+            self.bounds[1][a][i] = hi[a];
+        }
+        self.children[i] = child;
+    }
+
+    /// Slots in use.
+    pub fn child_count(&self) -> usize {
+        self.children
+            .iter()
+            .filter(|c| **c != ChildRef::EMPTY)
+            .count()
+    }
+}
+
+/// A BVH with `W`-wide nodes (root at index 0) and leaves made of `P`-wide primitive packs.
+#[derive(Clone, Debug, Default)]
+pub struct WideBvh<const W: usize> {
+    /// All nodes; the root is `nodes[0]` unless the tree is empty.
+    pub nodes: Vec<WideNode<W>>,
+    /// Pack width `P`: leaves group primitives `P` at a time.
+    pub pack_width: usize,
+    /// Pack `k`'s primitive ids are `pack_prims[k·P .. (k+1)·P]`; `u32::MAX` is padding.
+    pub pack_prims: Vec<u32>,
+    /// Bounds of the whole tree.
+    pub bounds: Aabb,
+}
+
+/// Shape and cost of a [`WideBvh`], from [`WideBvh::stats`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct WideBvhStats {
+    /// Nodes.
+    pub nodes: usize,
+    /// Leaves (runs of packs).
+    pub leaves: usize,
+    /// Packs.
+    pub packs: usize,
+    /// Primitives in packs.
+    pub primitives: usize,
+    /// Mean used slots per node.
+    pub mean_children: f64,
+    /// Mean fraction of pack lanes that hold a primitive.
+    pub pack_fill: f64,
+    /// Longest root-to-leaf path in nodes.
+    pub depth: usize,
+    /// Bytes of the node array (the packs are counted by their owner).
+    pub node_bytes: usize,
+}
+
+impl<const W: usize> WideBvh<W> {
+    /// Packs in the tree.
+    pub fn pack_count(&self) -> usize {
+        self.pack_prims.len().checked_div(self.pack_width).unwrap_or(0)
+    }
+
+    /// True when the tree holds nothing.
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    /// Node, leaf and pack counts, fill, depth and memory.
+    pub fn stats(&self) -> WideBvhStats {
+        let mut leaves = 0;
+        let mut slots = 0;
+        let mut depth = 0;
+        let mut stack = Vec::new();
+        if !self.nodes.is_empty() {
+            stack.push((0usize, 1usize));
+        }
+        while let Some((i, d)) = stack.pop() {
+            depth = depth.max(d);
+            for c in self.nodes[i].children {
+                if c == ChildRef::EMPTY {
+                    continue;
+                }
+                slots += 1;
+                if c.is_leaf() {
+                    leaves += 1;
+                } else {
+                    stack.push((c.index(), d + 1));
+                }
+            }
+        }
+        let packs = self.pack_count();
+        let primitives = self.pack_prims.iter().filter(|&&p| p != u32::MAX).count();
+        WideBvhStats {
+            nodes: self.nodes.len(),
+            leaves,
+            packs,
+            primitives,
+            mean_children: slots as f64 / self.nodes.len().max(1) as f64,
+            pack_fill: primitives as f64 / self.pack_prims.len().max(1) as f64,
+            depth,
+            node_bytes: std::mem::size_of_val(self.nodes.as_slice()),
+        }
+    }
+
+    /// Checks the structural invariants: every node reached once from the root, every pack in
+    /// exactly one leaf, child boxes inside their parent's slot box, leaf boxes holding their
+    /// primitives' boxes (when `prim_bounds` is given), and every primitive id in range and
+    /// present once. Returns the first violation found. Used by the tests.
+    pub fn validate(&self, prim_bounds: Option<&[Aabb]>) -> Result<(), String> {
+        if self.nodes.is_empty() {
+            return if self.pack_prims.is_empty() {
+                Ok(())
+            } else {
+                Err("empty tree with packs".into())
+            };
+        }
+        if self.pack_width == 0 || self.pack_prims.len() % self.pack_width != 0 {
+            return Err("pack_prims is not a whole number of packs".into());
+        }
+        let mut seen_node = vec![false; self.nodes.len()];
+        let mut seen_pack = vec![false; self.pack_count()];
+        let mut stack = vec![(0usize, self.bounds)];
+        while let Some((i, parent_box)) = stack.pop() {
+            let node = self
+                .nodes
+                .get(i)
+                .ok_or_else(|| format!("node {i} out of range"))?;
+            if std::mem::replace(&mut seen_node[i], true) {
+                return Err(format!("node {i} reached twice"));
+            }
+            for (s, &c) in node.children.iter().enumerate() {
+                let b = node.child_bounds(s);
+                if c == ChildRef::EMPTY {
+                    if b.min.x != f32::INFINITY || b.max.x != f32::NEG_INFINITY {
+                        return Err(format!("node {i} slot {s} is empty with a non-empty box"));
+                    }
+                    continue;
+                }
+                if !parent_box.contains(&b) {
+                    return Err(format!("node {i} slot {s} box outside its parent's"));
+                }
+                if !c.is_leaf() {
+                    stack.push((c.index(), b));
+                    continue;
+                }
+                let (first, count) = c.packs();
+                for k in first..first + count {
+                    let seen = seen_pack
+                        .get_mut(k)
+                        .ok_or_else(|| format!("node {i} slot {s}: pack {k} out of range"))?;
+                    if std::mem::replace(seen, true) {
+                        return Err(format!("pack {k} in two leaves"));
+                    }
+                    let lanes = &self.pack_prims[k * self.pack_width..(k + 1) * self.pack_width];
+                    if lanes[0] == u32::MAX {
+                        return Err(format!("pack {k} is empty"));
+                    }
+                    if let Some(pb) = prim_bounds {
+                        for &p in lanes.iter().filter(|&&p| p != u32::MAX) {
+                            let pbox = pb
+                                .get(p as usize)
+                                .ok_or_else(|| format!("primitive {p} out of range"))?;
+                            if !b.contains(pbox) {
+                                return Err(format!("leaf box does not hold primitive {p}"));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(i) = seen_node.iter().position(|s| !s) {
+            return Err(format!("node {i} unreachable"));
+        }
+        if let Some(k) = seen_pack.iter().position(|s| !s) {
+            return Err(format!("pack {k} in no leaf"));
+        }
+        let mut ids: Vec<u32> = self
+            .pack_prims
+            .iter()
+            .copied()
+            .filter(|&p| p != u32::MAX)
+            .collect();
+        ids.sort_unstable();
+        if ids.windows(2).any(|w| w[0] == w[1]) {
+            return Err("a primitive is in two packs".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn node_sizes() {
+        assert_eq!(std::mem::size_of::<WideNode<8>>(), 256);
+        assert_eq!(std::mem::size_of::<WideNode<4>>(), 128);
+    }
+
+    #[test]
+    fn child_refs_round_trip() {
+        for (first, count) in [(0, 1), (5, 16), (ChildRef::MAX_PACKS - 16, 16), (77, 3)] {
+            let c = ChildRef::leaf(first, count);
+            assert!(c.is_leaf());
+            assert_eq!(c.packs(), (first as usize, count as usize));
+        }
+        let n = ChildRef::node(ChildRef::MAX_NODES - 1);
+        assert!(!n.is_leaf());
+        assert_eq!(n.index(), (ChildRef::MAX_NODES - 1) as usize);
+        assert!(ChildRef::EMPTY.is_leaf());
+    }
+}

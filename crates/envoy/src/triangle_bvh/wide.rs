@@ -1,0 +1,251 @@
+//! The wide layouts of a [`super::TriangleBvh`]: a [`WideBvh`] over SIMD triangle packs, and
+//! its ray queries compiled once per instruction set.
+//!
+//! The whole traversal — box tests, stack, leaf packs — is monomorphised inside one
+//! `#[target_feature]` function per [`Isa`], so every lane operation inlines to one instruction
+//! of that ISA. A batch of rays enters that function once; a single-ray query enters it per ray
+//! (one predictable `match` and a call).
+
+use crate::bvh::{Bvh2, CollapseError, CollapseOptions, WideBvh, WideNode, collapse};
+use crate::intersect::{PackHit, PackKernel, PackRay, TrianglePack, Watertight};
+use crate::traverse::{Counters, LeafQuery, traverse_wide};
+use crate::{Hit, Ray, TriangleMesh};
+#[cfg(all(
+    any(target_arch = "x86", target_arch = "x86_64"),
+    target_feature = "sse2"
+))]
+use envoy_math::Isa;
+use envoy_math::{AvailableIsa, Float, Vec3};
+use rayon::prelude::*;
+
+/// A `W`-wide tree whose leaves are `P`-wide watertight triangle packs.
+#[derive(Clone, Debug)]
+pub(crate) struct WideTriangles<const W: usize, const P: usize> {
+    pub(crate) tree: WideBvh<W>,
+    pub(crate) packs: Vec<TrianglePack<P>>,
+}
+
+impl<const W: usize, const P: usize> WideTriangles<W, P> {
+    /// Collapses `bvh` (built over `mesh`'s triangles) and packs the leaves' triangles.
+    pub(crate) fn new(
+        bvh: &Bvh2,
+        mesh: &TriangleMesh<'_>,
+        options: &CollapseOptions,
+    ) -> Result<Self, CollapseError> {
+        let options = CollapseOptions {
+            pack_width: P,
+            ..*options
+        };
+        let tree = collapse::<W>(bvh, &options)?;
+        let packs = tree
+            .pack_prims
+            .par_chunks(P)
+            .with_min_len(1 << 10)
+            .map(|ids| {
+                let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
+                let tris: Vec<[Vec3; 3]> =
+                    ids[..n].iter().map(|&i| mesh.triangle(i as usize)).collect();
+                TrianglePack::new(&tris, &ids[..n])
+            })
+            .collect();
+        Ok(Self { tree, packs })
+    }
+
+    /// Bytes of nodes and packs.
+    pub(crate) fn memory_bytes(&self) -> usize {
+        std::mem::size_of_val(self.tree.nodes.as_slice())
+            + std::mem::size_of_val(self.packs.as_slice())
+    }
+}
+
+/// The leaf test over packs: closest hit (`ANY = false`) or first hit (`ANY = true`).
+struct PackQuery<'a, L: Float, const P: usize, const ANY: bool> {
+    packs: &'a [TrianglePack<P>],
+    ray: PackRay<L>,
+    /// The far end of the ray, shrunk to the closest hit so far.
+    tmax: f32,
+    hit: Option<PackHit>,
+}
+
+impl<L: Float<Array = [f32; P]>, const P: usize, const ANY: bool> LeafQuery
+    for PackQuery<'_, L, P, ANY>
+{
+    const ANY_HIT: bool = ANY;
+
+    #[inline(always)]
+    fn tmax(&self) -> f32 {
+        self.tmax
+    }
+
+    #[inline(always)]
+    fn leaf(&mut self, first: u32, count: u32) -> bool {
+        let mut found = false;
+        for pack in &self.packs[first as usize..(first + count) as usize] {
+            if let Some(h) = Watertight::intersect(&self.ray, pack, self.tmax) {
+                self.tmax = h.t;
+                self.hit = Some(h);
+                found = true;
+                if ANY {
+                    break;
+                }
+            }
+        }
+        found
+    }
+
+    #[inline(always)]
+    fn leaf_primitives(&self, first: u32, count: u32) -> u32 {
+        self.packs[first as usize..(first + count) as usize]
+            .iter()
+            .map(|p| p.len)
+            .sum()
+    }
+}
+
+/// One ray through the tree, in box lanes `B` and pack lanes `L` (whatever ISA the caller was
+/// compiled for). `proof` is a `B` value (see [`traverse_wide`]).
+#[inline(always)]
+fn query_one<B, L, const W: usize, const P: usize, const ANY: bool, C>(
+    proof: B,
+    nodes: &[WideNode<W>],
+    packs: &[TrianglePack<P>],
+    ray: &Ray,
+    counters: &mut C,
+) -> Hit
+where
+    B: Float<Array = [f32; W]>,
+    L: Float<Array = [f32; P]>,
+    C: Counters,
+{
+    counters.ray_traced();
+    if !ray.is_valid() {
+        return Hit::MISS;
+    }
+    let mut q = PackQuery::<L, P, ANY> {
+        packs,
+        ray: PackRay::new(ray.origin, ray.dir, ray.tmin),
+        tmax: ray.tmax,
+        hit: None,
+    };
+    traverse_wide(proof, nodes, ray, &mut q, counters);
+    match q.hit {
+        Some(h) => Hit {
+            t: h.t,
+            prim: h.prim,
+            u: h.u,
+            v: h.v,
+        },
+        None => Hit::MISS,
+    }
+}
+
+/// Rays `rays` into `hits`, in lane types `B` / `L`.
+#[inline(always)]
+fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, C>(
+    nodes: &[WideNode<W>],
+    packs: &[TrianglePack<P>],
+    rays: &[Ray],
+    hits: &mut [Hit],
+    counters: &mut C,
+) where
+    B: Float<Array = [f32; W]>,
+    L: Float<Array = [f32; P]>,
+    C: Counters,
+{
+    // One CPU check per chunk; every other `B` value derives from this one.
+    let proof = B::splat(0.0);
+    for (ray, hit) in rays.iter().zip(hits) {
+        *hit = query_one::<B, L, W, P, ANY, C>(proof, nodes, packs, ray, counters);
+    }
+}
+
+/// Per-ISA entry points for one `(W, P)` pair: the box lane type and the pack lane type of
+/// each level. The feature lists must match what `Isa::is_available` checks.
+macro_rules! wide_dispatch {
+    ($w:literal, $p:literal, $box_portable:ty, $box_sse:ty, $box_avx2:ty,
+     $pack_portable:ty, $pack_sse:ty, $pack_avx2:ty) => {
+        impl WideTriangles<$w, $p> {
+            /// Closest (`ANY = false`) or any hits of `rays` into `hits` under `isa`.
+            pub(crate) fn query_chunk<const ANY: bool, C: Counters>(
+                &self,
+                isa: AvailableIsa,
+                rays: &[Ray],
+                hits: &mut [Hit],
+                counters: &mut C,
+            ) {
+                let (nodes, packs) = (self.tree.nodes.as_slice(), self.packs.as_slice());
+                #[cfg(all(
+                    any(target_arch = "x86", target_arch = "x86_64"),
+                    target_feature = "sse2"
+                ))]
+                {
+                    /// # Safety
+                    /// The CPU must support SSE4.2.
+                    #[target_feature(enable = "sse4.2")]
+                    unsafe fn sse42<const ANY: bool, C: Counters>(
+                        nodes: &[WideNode<$w>],
+                        packs: &[TrianglePack<$p>],
+                        rays: &[Ray],
+                        hits: &mut [Hit],
+                        counters: &mut C,
+                    ) {
+                        query_chunk::<$box_sse, $pack_sse, $w, $p, ANY, C>(
+                            nodes, packs, rays, hits, counters,
+                        )
+                    }
+                    /// # Safety
+                    /// The CPU must support AVX2 and FMA.
+                    #[target_feature(enable = "avx2,fma")]
+                    unsafe fn avx2<const ANY: bool, C: Counters>(
+                        nodes: &[WideNode<$w>],
+                        packs: &[TrianglePack<$p>],
+                        rays: &[Ray],
+                        hits: &mut [Hit],
+                        counters: &mut C,
+                    ) {
+                        query_chunk::<$box_avx2, $pack_avx2, $w, $p, ANY, C>(
+                            nodes, packs, rays, hits, counters,
+                        )
+                    }
+                    /// # Safety
+                    /// The CPU must support AVX-512 F/BW/DQ/VL, AVX2 and FMA.
+                    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+                    unsafe fn avx512<const ANY: bool, C: Counters>(
+                        nodes: &[WideNode<$w>],
+                        packs: &[TrianglePack<$p>],
+                        rays: &[Ray],
+                        hits: &mut [Hit],
+                        counters: &mut C,
+                    ) {
+                        query_chunk::<$box_avx2, $pack_avx2, $w, $p, ANY, C>(
+                            nodes, packs, rays, hits, counters,
+                        )
+                    }
+                    match isa.get() {
+                        // SAFETY: an `AvailableIsa` is only made for a level the CPU has.
+                        Isa::Sse42 => return unsafe { sse42::<ANY, C>(nodes, packs, rays, hits, counters) },
+                        // SAFETY: as above (AVX2 + FMA detected).
+                        Isa::Avx2 => return unsafe { avx2::<ANY, C>(nodes, packs, rays, hits, counters) },
+                        // SAFETY: as above (AVX-512 F/BW/DQ/VL, AVX2, FMA detected).
+                        Isa::Avx512 => return unsafe { avx512::<ANY, C>(nodes, packs, rays, hits, counters) },
+                        Isa::Scalar => {}
+                    }
+                }
+                let _ = isa;
+                query_chunk::<$box_portable, $pack_portable, $w, $p, ANY, C>(
+                    nodes, packs, rays, hits, counters,
+                )
+            }
+        }
+    };
+}
+
+#[cfg(all(
+    any(target_arch = "x86", target_arch = "x86_64"),
+    target_feature = "sse2"
+))]
+use envoy_math::x86::{F32x4Sse, F32x8Avx};
+use envoy_math::{F32x4, F32x8};
+
+wide_dispatch!(8, 4, F32x8, F32x8, F32x8Avx, F32x4, F32x4Sse, F32x4Sse);
+wide_dispatch!(4, 4, F32x4, F32x4Sse, F32x4Sse, F32x4, F32x4Sse, F32x4Sse);

@@ -30,6 +30,7 @@
 pub mod build;
 pub mod bvh;
 pub mod intersect;
+mod memory;
 pub mod mesh;
 pub mod procedural;
 mod ray;

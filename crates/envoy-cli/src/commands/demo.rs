@@ -5,7 +5,7 @@ use crate::common::{millions_per_s, thread_pool, timed};
 use crate::render::{RenderSettings, Shading, render, write_png};
 use anyhow::Result;
 use envoy::rays::{RayKind, generate_rays};
-use envoy::{BuildOptions, Builder, Layout, Hit, TriangleBvh};
+use envoy::{BuildOptions, Builder, Hit, Layout, TriangleBvh};
 use std::path::PathBuf;
 
 /// Detail of the default demo scene (about 400k triangles).

@@ -52,7 +52,15 @@ pub fn run(a: &Args) -> Result<()> {
         ao_samples: a.ao_samples,
     };
     let ((bvh, build_ms), (img, render_ms)) = pool.install(|| {
-        let b = timed(|| TriangleBvh::build(&mesh, &BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) }));
+        let b = timed(|| {
+            TriangleBvh::build(
+                &mesh,
+                &BuildOptions {
+                    layout: a.layout,
+                    ..BuildOptions::with_builder(a.builder)
+                },
+            )
+        });
         let i = timed(|| render(&mesh, &b.0, &settings));
         (b, i)
     });

@@ -29,8 +29,17 @@ pub struct Args {
 pub fn run(a: &Args) -> Result<()> {
     let mesh = load_mesh(&a.mesh)?;
     let pool = thread_pool(a.threads)?;
-    let (bvh, build_ms) = pool
-        .install(|| timed(|| TriangleBvh::build(&mesh, &BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) })));
+    let (bvh, build_ms) = pool.install(|| {
+        timed(|| {
+            TriangleBvh::build(
+                &mesh,
+                &BuildOptions {
+                    layout: a.layout,
+                    ..BuildOptions::with_builder(a.builder)
+                },
+            )
+        })
+    });
     let s = bvh.stats();
     if a.json {
         let v = serde_json::json!({

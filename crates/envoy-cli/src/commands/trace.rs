@@ -5,7 +5,7 @@ use crate::common::outln;
 use crate::common::{load_mesh, median, millions_per_s, progress, thread_pool, timed};
 use anyhow::{Result, bail};
 use envoy::intersect::BruteForce;
-use envoy::{BuildOptions, Builder, Layout, Hit, Ray, RayStats, TriangleBvh};
+use envoy::{BuildOptions, Builder, Hit, Layout, Ray, RayStats, TriangleBvh};
 use rayon::prelude::*;
 use std::path::PathBuf;
 
@@ -55,7 +55,10 @@ pub fn run(a: &Args) -> Result<()> {
     let mesh = load_mesh(&a.mesh)?;
     let rays: Vec<Ray> = envoy_io::read_records(&a.rays)?;
     let pool = thread_pool(a.threads)?;
-    let options = BuildOptions { layout: a.layout, ..BuildOptions::with_builder(a.builder) };
+    let options = BuildOptions {
+        layout: a.layout,
+        ..BuildOptions::with_builder(a.builder)
+    };
     let mut hits = vec![Hit::MISS; rays.len()];
     let trace = |bvh: &TriangleBvh, hits: &mut [Hit]| {
         if a.any_hit {

@@ -90,6 +90,10 @@ pub fn collapse<const W: usize>(
     if bvh.is_empty() {
         return Ok(out);
     }
+    // Each wide node stands for a distinct binary internal node (plus a few for oversized
+    // leaves), so this capacity is rarely exceeded; unused capacity is only address space.
+    let internal = bvh.nodes.len() / 2;
+    out.nodes = crate::memory::huge_vec(internal + 16);
     let packs_upper_bound = bvh
         .nodes
         .iter()

@@ -164,7 +164,10 @@ pub struct WideBvhStats {
 impl<const W: usize> WideBvh<W> {
     /// Packs in the tree.
     pub fn pack_count(&self) -> usize {
-        self.pack_prims.len().checked_div(self.pack_width).unwrap_or(0)
+        self.pack_prims
+            .len()
+            .checked_div(self.pack_width)
+            .unwrap_or(0)
     }
 
     /// True when the tree holds nothing.
@@ -221,7 +224,7 @@ impl<const W: usize> WideBvh<W> {
                 Err("empty tree with packs".into())
             };
         }
-        if self.pack_width == 0 || self.pack_prims.len() % self.pack_width != 0 {
+        if self.pack_width == 0 || !self.pack_prims.len().is_multiple_of(self.pack_width) {
             return Err("pack_prims is not a whole number of packs".into());
         }
         let mut seen_node = vec![false; self.nodes.len()];

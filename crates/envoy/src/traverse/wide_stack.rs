@@ -82,9 +82,8 @@ pub(crate) fn traverse_wide<B, const W: usize, Q, C>(
             counters.node_visited();
             let b = &node.bounds;
             let dist = |side: usize, a: usize| (proof.load_array_like(&b[side][a]) - o[a]) * id[a];
-            let near = dist(near_side[0], 0).fast_max(
-                dist(near_side[1], 1).fast_max(dist(near_side[2], 2).fast_max(neg_inf)),
-            );
+            let near = dist(near_side[0], 0)
+                .fast_max(dist(near_side[1], 1).fast_max(dist(near_side[2], 2).fast_max(neg_inf)));
             let far = dist(1 - near_side[0], 0).fast_min(
                 dist(1 - near_side[1], 1).fast_min(dist(1 - near_side[2], 2).fast_min(pos_inf)),
             );

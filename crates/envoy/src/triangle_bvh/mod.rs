@@ -8,8 +8,8 @@ use crate::intersect::WatertightRay;
 use crate::traverse::{Counters, LeafQuery, RayStats, traverse_bvh2};
 use crate::{Hit, Ray, TriangleMesh};
 use envoy_math::{Aabb, AvailableIsa, Vec3};
-use wide::WideTriangles;
 use rayon::prelude::*;
+use wide::WideTriangles;
 
 /// Rays per rayon task in the batch queries: large enough to amortise scheduling, small
 /// enough to balance two cores on uneven rays.
@@ -38,7 +38,9 @@ pub struct TriangleBvh {
 #[derive(Clone, Debug)]
 enum Storage {
     /// The binary tree; `tris[k]` is triangle `bvh.prim_indices[k]`.
-    Bvh2 { tris: Vec<[Vec3; 3]> },
+    Bvh2 {
+        tris: Vec<[Vec3; 3]>,
+    },
     Bvh4(WideTriangles<4, 4>),
     Bvh8(WideTriangles<8, 4>),
 }
@@ -114,6 +116,7 @@ impl TriangleBvh {
                     Storage::Bvh2 { tris } => tris,
                     _ => Vec::new(),
                 };
+                crate::memory::reserve_huge(&mut tris, self.bvh.prim_indices.len());
                 self.bvh
                     .prim_indices
                     .par_iter()

@@ -8,6 +8,7 @@
 
 use crate::bvh::{Bvh2, CollapseError, CollapseOptions, WideBvh, WideNode, collapse};
 use crate::intersect::{PackHit, PackKernel, PackRay, TrianglePack, Watertight};
+use crate::memory::huge_vec;
 use crate::traverse::{Counters, LeafQuery, traverse_wide};
 use crate::{Hit, Ray, TriangleMesh};
 #[cfg(all(
@@ -37,17 +38,19 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
             ..*options
         };
         let tree = collapse::<W>(bvh, &options)?;
-        let packs = tree
-            .pack_prims
+        let mut packs = huge_vec(tree.pack_count());
+        tree.pack_prims
             .par_chunks(P)
             .with_min_len(1 << 10)
             .map(|ids| {
                 let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
-                let tris: Vec<[Vec3; 3]> =
-                    ids[..n].iter().map(|&i| mesh.triangle(i as usize)).collect();
-                TrianglePack::new(&tris, &ids[..n])
+                let mut tris = [[Vec3::ZERO; 3]; P];
+                for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
+                    *t = mesh.triangle(i as usize);
+                }
+                TrianglePack::new(&tris[..n], &ids[..n])
             })
-            .collect();
+            .collect_into_vec(&mut packs);
         Ok(Self { tree, packs })
     }
 
@@ -222,12 +225,18 @@ macro_rules! wide_dispatch {
                         )
                     }
                     match isa.get() {
-                        // SAFETY: an `AvailableIsa` is only made for a level the CPU has.
-                        Isa::Sse42 => return unsafe { sse42::<ANY, C>(nodes, packs, rays, hits, counters) },
-                        // SAFETY: as above (AVX2 + FMA detected).
-                        Isa::Avx2 => return unsafe { avx2::<ANY, C>(nodes, packs, rays, hits, counters) },
-                        // SAFETY: as above (AVX-512 F/BW/DQ/VL, AVX2, FMA detected).
-                        Isa::Avx512 => return unsafe { avx512::<ANY, C>(nodes, packs, rays, hits, counters) },
+                        Isa::Sse42 => {
+                            // SAFETY: an `AvailableIsa` is only made for a level the CPU has.
+                            return unsafe { sse42::<ANY, C>(nodes, packs, rays, hits, counters) };
+                        }
+                        Isa::Avx2 => {
+                            // SAFETY: as above (AVX2 + FMA detected).
+                            return unsafe { avx2::<ANY, C>(nodes, packs, rays, hits, counters) };
+                        }
+                        Isa::Avx512 => {
+                            // SAFETY: as above (AVX-512 F/BW/DQ/VL, AVX2, FMA detected).
+                            return unsafe { avx512::<ANY, C>(nodes, packs, rays, hits, counters) };
+                        }
                         Isa::Scalar => {}
                     }
                 }

@@ -1,4 +1,5 @@
-//! `envoy-bench`: Envoy side by side with Embree on the same meshes and the same rays.
+//! `envoy-bench`: Envoy side by side with Embree and other Rust BVH crates (obvhs, bvh,
+//! parry3d) on the same meshes and the same rays.
 //!
 //! ```sh
 //! cargo run --release -p envoy-bench --features embree -- \
@@ -8,14 +9,17 @@
 //! ```
 //!
 //! For every mesh and thread count, each peer (every Envoy builder; Embree LOW / MEDIUM / HIGH
-//! with the `embree` feature) is built and traced `--warmup + --reps` times, peers interleaved
+//! with the `embree` feature; obvhs, bvh and parry3d with features `obvhs`, `bvh-crate`,
+//! `parry`, or all of them with `all-peers`) is built and traced `--warmup + --reps` times, peers interleaved
 //! within a repetition; medians of the timed repetitions are reported. The last repetition's
 //! hits are checked against a reference peer (Embree MEDIUM, or Envoy SAH without Embree).
 //! The report is printed as Markdown and, with `--out DIR`, written to
-//! `DIR/<date>-<machine>.md` with a CSV beside it.
+//! `DIR/<date>-<machine>.md` with a CSV and SVG plots ([`plots`]) beside it.
 
 mod peers;
+mod plots;
 mod report;
+mod rust_peers;
 mod scene;
 
 #[cfg(feature = "embree")]
@@ -24,9 +28,9 @@ mod embree;
 use anyhow::{Context as _, Result, bail};
 use clap::Parser;
 use envoy::rays::RayKind;
-use envoy::{Builder, Hit, Layout, Ray, RayStats, TriangleMesh};
+use envoy::{Builder, Hit, Layout, Ray, TriangleMesh};
 use peers::{Built, Context, Peer, Prepared};
-use report::{Agreement, Row, RunInfo, SetResult};
+use report::{Agreement, Row, RunInfo, SetResult, Work};
 use scene::RaySet;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -36,7 +40,8 @@ use std::time::Instant;
 #[derive(Parser, Debug)]
 #[command(
     name = "envoy-bench",
-    about = "Benchmark Envoy's builders and traversal side by side with Embree (feature `embree`)"
+    about = "Benchmark Envoy's builders and traversal side by side with Embree (feature `embree`) \
+             and the obvhs, bvh and parry3d crates (features `obvhs`, `bvh-crate`, `parry`)"
 )]
 struct Args {
     /// Mesh file (.ply/.obj, optionally .gz/.zst) or builtin:sphere | builtin:sphere-small |
@@ -66,10 +71,12 @@ struct Args {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Peers, comma-separated (default: every Envoy builder and, with the `embree` feature,
-    /// embree-low, embree-medium, embree-high; also embree-{low,medium,high}-p16, or `all`).
+    /// embree-low, embree-medium, embree-high; also embree-{low,medium,high}-p16; with the
+    /// crate features obvhs-{bvh2,cwbvh}-<preset>, bvh-sah, parry-{binned,ploc}; or `all`).
     #[arg(long)]
     peers: Option<String>,
-    /// Folder for `<date>-<machine>.md` and `.csv` (created if missing); stdout only without.
+    /// Folder for `<date>-<machine>.md`, `.csv` and `-<mesh>-<plot>.svg` (created if missing);
+    /// stdout only without.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Machine description for the report and file name (default: CPU model and core count).
@@ -91,7 +98,7 @@ struct Args {
     /// `verbose=1` to print the ISA Embree selected).
     #[arg(long, default_value = "")]
     embree_config: String,
-    /// Skip Envoy's work counters (nodes and triangles per ray).
+    /// Skip the work counters (nodes and triangles per ray; Envoy and the Rust crates).
     #[arg(long)]
     no_counters: bool,
     /// Print up to N disagreeing rays per (peer, ray set) to stderr: the ray, the reference's
@@ -198,6 +205,7 @@ fn run(a: &Args) -> Result<()> {
             }
         ));
     }
+    info.notes.extend(peers::crate_notes(&peers));
     info.notes.push(
         "Envoy memory = nodes + primitive indices + leaf-ordered triangle copy. SAH cost uses \
          Envoy's formula (C_trav = C_isect = 1); Embree's tree is not visible (n/a)."
@@ -235,6 +243,9 @@ fn run(a: &Args) -> Result<()> {
         std::fs::write(&csv_path, report::csv(&rows))
             .with_context(|| format!("writing {}", csv_path.display()))?;
         eprintln!("wrote {} and {}", md_path.display(), csv_path.display());
+        for p in plots::write_all(dir, &stem, &rows)? {
+            eprintln!("wrote {}", p.display());
+        }
     }
 
     if let Some(min) = a.min_agreement {
@@ -327,10 +338,20 @@ fn command_line() -> String {
             }
         })
         .collect();
-    let features = if cfg!(feature = "embree") {
-        " --features embree"
+    let on: Vec<&str> = [
+        ("embree", cfg!(feature = "embree")),
+        ("obvhs", cfg!(feature = "obvhs")),
+        ("bvh-crate", cfg!(feature = "bvh-crate")),
+        ("parry", cfg!(feature = "parry")),
+    ]
+    .iter()
+    .filter(|(_, enabled)| *enabled)
+    .map(|(name, _)| *name)
+    .collect();
+    let features = if on.is_empty() {
+        String::new()
     } else {
-        ""
+        format!(" --features {}", on.join(","))
     };
     format!(
         "cargo run --release -p envoy-bench{features} -- {}",
@@ -408,7 +429,7 @@ fn bench_mesh(
     reps: usize,
 ) -> Result<Vec<Row>> {
     let prep = Prepared::new(mesh, peers);
-    let mut counters: HashMap<Peer, Vec<(RayStats, RayStats)>> = HashMap::new();
+    let mut counters: HashMap<Peer, Vec<(Work, Work)>> = HashMap::new();
     let mut closest: Vec<Vec<Hit>> = work
         .sets
         .iter()

@@ -1,8 +1,17 @@
-//! The ray tracers compared: every Envoy builder, and Embree at each build quality (with the
-//! `embree` feature).
+//! The ray tracers compared: every Envoy builder, Embree at each build quality (feature
+//! `embree`), and the Rust BVH crates `obvhs`, `bvh` and `parry3d` (features `obvhs`,
+//! `bvh-crate`, `parry`; see [`crate::rust_peers`]).
+//!
+//! Adding a peer: a [`Peer`] variant (with its name in [`Peer::name`] and its place in
+//! [`Peer::defaults`] / [`Peer::available`]), and a structure built in [`Built::build`]. A
+//! peer traced one ray at a time implements [`RayPeer`] and is built as [`Built::Rust`]: the
+//! batch loops, counters and agreement then come for free.
 
+use crate::report::Work;
+#[allow(unused_imports)]
+use crate::rust_peers::{self, RayPeer};
 use anyhow::{Result, bail};
-use envoy::{BuildOptions, Builder, Hit, Layout, Ray, RayStats, TriangleBvh, TriangleMesh};
+use envoy::{BuildOptions, Builder, Hit, Layout, Ray, TriangleBvh, TriangleMesh};
 #[cfg(feature = "embree")]
 use rayon::prelude::*;
 
@@ -30,6 +39,20 @@ pub enum Peer {
         /// `RTC_SCENE_FLAG_ROBUST`: Embree's watertight (slower) mode.
         robust: bool,
     },
+    /// The `obvhs` crate: a PLOC build preset, traversed as BVH2 or CWBVH.
+    #[cfg(feature = "obvhs")]
+    Obvhs {
+        /// Tree layout traversed.
+        layout: rust_peers::obvhs::Layout,
+        /// The crate's build preset.
+        preset: rust_peers::obvhs::Preset,
+    },
+    /// The `bvh` crate (svenstaro): binned SAH, one triangle a leaf.
+    #[cfg(feature = "bvh-crate")]
+    BvhCrate,
+    /// `parry3d`'s BVH with this build strategy.
+    #[cfg(feature = "parry")]
+    Parry(rust_peers::parry::Strategy),
 }
 
 impl Peer {
@@ -53,17 +76,59 @@ impl Peer {
                     if packets { "-p16" } else { "" }
                 )
             }
+            #[cfg(feature = "obvhs")]
+            Peer::Obvhs { layout, preset } => {
+                format!("obvhs-{}-{}", layout.name(), preset.name())
+            }
+            #[cfg(feature = "bvh-crate")]
+            Peer::BvhCrate => "bvh-sah".to_string(),
+            #[cfg(feature = "parry")]
+            Peer::Parry(s) => format!("parry-{}", s.name()),
         }
     }
 
     /// True for the Embree peers.
     pub fn is_embree(self) -> bool {
-        !matches!(self, Peer::Envoy(..))
+        #[cfg(feature = "embree")]
+        return matches!(self, Peer::Embree { .. });
+        #[cfg(not(feature = "embree"))]
+        false
+    }
+
+    /// The peers from other Rust crates compiled in, in report order; `all` adds every
+    /// obvhs preset.
+    fn rust_crates(all: bool) -> Vec<Peer> {
+        let _ = all;
+        // Each crate's block is compiled only with its feature, hence the lint allowances.
+        #[allow(unused_mut, clippy::vec_init_then_push)]
+        let mut v = Vec::new();
+        #[cfg(feature = "obvhs")]
+        {
+            use rust_peers::obvhs::{Layout, Preset};
+            let presets: &[Preset] = if all {
+                &Preset::ALL
+            } else {
+                &[Preset::Fast, Preset::Medium, Preset::Slow]
+            };
+            for layout in Layout::ALL {
+                for &preset in presets {
+                    if all || layout == Layout::Cwbvh || preset == Preset::Medium {
+                        v.push(Peer::Obvhs { layout, preset });
+                    }
+                }
+            }
+        }
+        #[cfg(feature = "bvh-crate")]
+        v.push(Peer::BvhCrate);
+        #[cfg(feature = "parry")]
+        v.extend(rust_peers::parry::Strategy::ALL.map(Peer::Parry));
+        v
     }
 
     /// The peers run when none are named: every Envoy builder in the default layout, the
     /// default builder in the binary layout, then Embree LOW, MEDIUM and HIGH with single-ray
-    /// queries.
+    /// queries, then the Rust crates compiled in (obvhs: CWBVH with the
+    /// fast, medium and slow presets and BVH2 with medium; bvh; parry binned and PLOC).
     pub fn defaults() -> Vec<Peer> {
         let mut v: Vec<Peer> = Builder::ALL
             .iter()
@@ -76,10 +141,12 @@ impl Peer {
             packets: false,
             robust: false,
         }));
+        v.extend(Self::rust_crates(false));
         v
     }
 
-    /// Every peer this binary can run (the defaults plus the packet and robust variants).
+    /// Every peer this binary can run (the defaults plus the packet and robust variants, and
+    /// every obvhs preset in both layouts).
     pub fn available() -> Vec<Peer> {
         let mut v = Self::defaults();
         for &b in Builder::ALL {
@@ -89,6 +156,10 @@ impl Peer {
                 }
             }
         }
+        v.extend(Self::rust_crates(true));
+        // `rust_crates(true)` repeats the default crate peers; keep the first of each.
+        let mut seen = std::collections::HashSet::new();
+        v.retain(|p| seen.insert(*p));
         #[cfg(feature = "embree")]
         for (robust, packets) in [(false, true), (true, false), (true, true)] {
             v.extend(embree::Quality::ALL.map(|quality| Peer::Embree {
@@ -126,11 +197,17 @@ impl Peer {
                 Some(&p) => out.push(p),
                 None => {
                     let names: Vec<String> = available.iter().map(|p| p.name()).collect();
-                    let hint = if name.starts_with("embree") && cfg!(not(feature = "embree")) {
-                        " (this binary was built without the `embree` feature)"
-                    } else {
-                        ""
-                    };
+                    let hint = [
+                        ("embree", "embree", cfg!(feature = "embree")),
+                        ("obvhs", "obvhs", cfg!(feature = "obvhs")),
+                        ("bvh-", "bvh-crate", cfg!(feature = "bvh-crate")),
+                        ("parry", "parry", cfg!(feature = "parry")),
+                    ]
+                    .iter()
+                    .find(|(prefix, _, on)| name.starts_with(prefix) && !on)
+                    .map_or_else(String::new, |(_, feature, _)| {
+                        format!(" (this binary was built without the `{feature}` feature)")
+                    });
                     bail!(
                         "unknown peer '{name}'{hint}; available: {}",
                         names.join(", ")
@@ -147,6 +224,53 @@ impl Peer {
     }
 }
 
+/// Report notes on the crate peers among `peers`: crate version, build and query API, and
+/// thread control.
+pub fn crate_notes(peers: &[Peer]) -> Vec<String> {
+    let _ = peers;
+    #[allow(unused_mut)]
+    let mut notes = Vec::new();
+    #[cfg(feature = "obvhs")]
+    if peers.iter().any(|p| matches!(p, Peer::Obvhs { .. })) {
+        notes.push(
+            "obvhs 0.4 (`parallel` feature): `build_bvh2_from_tris` / `build_cwbvh_from_tris` \
+             with the named `BvhBuildParams` preset (PLOC + reinsertion; `slow`/`very-slow` \
+             add spatial pre-splits), triangles then copied into leaf order (timed); queries \
+             `ray_traverse` (closest) and `ray_traverse_miss` (any-hit) with the crate's \
+             two-sided Möller–Trumbore `Triangle::intersect`. Builds multi-threaded on the \
+             rayon pool. Nodes per ray: n/a (the traversal calls back per triangle only)."
+                .to_string(),
+        );
+    }
+    #[cfg(feature = "bvh-crate")]
+    if peers.contains(&Peer::BvhCrate) {
+        notes.push(
+            "bvh 0.13 (svenstaro; default features: rayon, simd): shape array + \
+             `Bvh::build_par` (binned SAH, one triangle a leaf; multi-threaded on the rayon \
+             pool); closest hit = `nearest_traverse_iterator` (leaves by box entry distance, \
+             a heap per ray) stopped at the first box beyond the best hit, any-hit = \
+             `traverse_iterator` stopped at the first hit. The crate's triangle test culls \
+             back faces, so Envoy's two-sided Möller–Trumbore is used; its rays are unbounded, \
+             so `tmax` only limits the triangle hits. Nodes per ray: n/a."
+                .to_string(),
+        );
+    }
+    #[cfg(feature = "parry")]
+    if peers.iter().any(|p| matches!(p, Peer::Parry(_))) {
+        notes.push(
+            "parry3d 0.31: `parry-binned` = `TriMesh::new` (copies the arrays; binned SAH \
+             `Bvh`) + `CompositeShapeRef::cast_local_ray`; `parry-ploc` = \
+             `Bvh::from_leaves(Ploc)` over the triangle boxes + `Bvh::cast_ray` with \
+             `Triangle::cast_local_ray` (both best-first with a SIMD box test). Any-hit: \
+             `Bvh::traverse` with an early exit (parry has no any-hit ray query). \
+             Single-threaded builds (`--threads` only changes tracing). Nodes per ray = box \
+             tests (scalar test, same boxes)."
+                .to_string(),
+        );
+    }
+    notes
+}
+
 /// What a peer needs from the mesh, prepared once per mesh outside every timing.
 pub struct Prepared<'m> {
     /// The mesh itself.
@@ -154,6 +278,12 @@ pub struct Prepared<'m> {
     /// Embree's padded shared copy of the arrays.
     #[cfg(feature = "embree")]
     pub shared: Option<embree::SharedMesh>,
+    /// The mesh as obvhs triangles (its builders read a slice of them).
+    #[cfg(feature = "obvhs")]
+    pub obvhs: Option<Vec<::obvhs::triangle::Triangle>>,
+    /// The mesh in parry's vector types.
+    #[cfg(feature = "parry")]
+    pub parry: Option<rust_peers::parry::Input>,
 }
 
 impl<'m> Prepared<'m> {
@@ -167,6 +297,16 @@ impl<'m> Prepared<'m> {
                 .iter()
                 .any(|p| p.is_embree())
                 .then(|| embree::SharedMesh::new(mesh)),
+            #[cfg(feature = "obvhs")]
+            obvhs: peers
+                .iter()
+                .any(|p| matches!(p, Peer::Obvhs { .. }))
+                .then(|| rust_peers::obvhs::triangles(mesh)),
+            #[cfg(feature = "parry")]
+            parry: peers
+                .iter()
+                .any(|p| matches!(p, Peer::Parry(_)))
+                .then(|| rust_peers::parry::Input::new(mesh)),
         }
     }
 }
@@ -212,10 +352,13 @@ pub enum Built<'a> {
         /// Trace 16-ray packets.
         packets: bool,
     },
-    /// Uninhabited: uses the lifetime when Embree is compiled out.
-    #[cfg(not(feature = "embree"))]
-    #[allow(dead_code)]
-    Never(std::convert::Infallible, std::marker::PhantomData<&'a ()>),
+    /// A peer from another Rust crate, traced one ray at a time (never built when no crate
+    /// peer is compiled in).
+    #[cfg_attr(
+        not(any(feature = "obvhs", feature = "bvh-crate", feature = "parry")),
+        allow(dead_code)
+    )]
+    Rust(Box<dyn RayPeer + 'a>),
 }
 
 impl<'a> Built<'a> {
@@ -250,6 +393,29 @@ impl<'a> Built<'a> {
                     packets,
                 })
             }
+            #[cfg(feature = "obvhs")]
+            Peer::Obvhs { layout, preset } => {
+                let tris = prep
+                    .obvhs
+                    .as_ref()
+                    .expect("obvhs triangles for obvhs peers");
+                Ok(Built::Rust(Box::new(ctx.pool.install(|| {
+                    rust_peers::obvhs::Scene::build(prep.mesh, tris, layout, preset)
+                }))))
+            }
+            #[cfg(feature = "bvh-crate")]
+            Peer::BvhCrate => {
+                Ok(Built::Rust(Box::new(ctx.pool.install(|| {
+                    rust_peers::bvh_crate::Scene::build(prep.mesh)
+                }))))
+            }
+            #[cfg(feature = "parry")]
+            Peer::Parry(strategy) => {
+                let input = prep.parry.as_ref().expect("parry input for parry peers");
+                Ok(Built::Rust(Box::new(ctx.pool.install(|| {
+                    rust_peers::parry::Scene::build(prep.mesh, input, strategy)
+                })?)))
+            }
         }
     }
 
@@ -273,8 +439,7 @@ impl<'a> Built<'a> {
                         }
                     })
             }),
-            #[cfg(not(feature = "embree"))]
-            Built::Never(n, _) => match *n {},
+            Built::Rust(p) => p.intersect_batch(pool, rays, hits),
         }
     }
 
@@ -298,28 +463,30 @@ impl<'a> Built<'a> {
                         }
                     })
             }),
-            #[cfg(not(feature = "embree"))]
-            Built::Never(n, _) => match *n {},
+            Built::Rust(p) => p.occluded_batch(pool, rays, hits),
         }
     }
 
-    /// Work per query (Envoy only): closest-hit and any-hit counters over `rays`.
-    pub fn counters(&self, pool: &rayon::ThreadPool, rays: &[Ray]) -> Option<(RayStats, RayStats)> {
+    /// Work per query, closest-hit and any-hit, over `rays`: Envoy's counters, and what the
+    /// other Rust crates let be counted (`None` for Embree, whose traversal is not visible).
+    pub fn counters(&self, pool: &rayon::ThreadPool, rays: &[Ray]) -> Option<(Work, Work)> {
         match self {
             Built::Envoy(bvh) => {
                 let mut scratch = vec![Hit::MISS; rays.len()];
                 Some(pool.install(|| {
                     (
-                        bvh.intersect_batch_counted(rays, &mut scratch),
-                        bvh.intersect_any_batch_counted(rays, &mut scratch),
+                        Work::from(bvh.intersect_batch_counted(rays, &mut scratch)),
+                        Work::from(bvh.intersect_any_batch_counted(rays, &mut scratch)),
                     )
                 }))
             }
-            _ => None,
+            Built::Rust(p) => p.counters(pool, rays),
+            #[cfg(feature = "embree")]
+            Built::Embree { .. } => None,
         }
     }
 
-    /// SAH cost with Envoy's constants (Envoy only; Embree's tree is not visible).
+    /// SAH cost with Envoy's constants (Envoy only; the other trees are not in Envoy's form).
     pub fn sah_cost(&self) -> Option<f64> {
         match self {
             Built::Envoy(bvh) => Some(bvh.stats().sah_cost),
@@ -328,14 +495,162 @@ impl<'a> Built<'a> {
     }
 
     /// Bytes the structure holds: Envoy's node, index and leaf-ordered triangle arrays;
-    /// Embree's net allocation for the scene (nodes and its own triangle copy).
+    /// Embree's net allocation for the scene (nodes and its own triangle copy); for the other
+    /// crates, their node, index and triangle arrays.
     pub fn memory_bytes(&self) -> Option<usize> {
         match self {
             Built::Envoy(bvh) => Some(bvh.stats().memory_bytes),
             #[cfg(feature = "embree")]
             Built::Embree { scene, .. } => Some(scene.memory_bytes()),
-            #[cfg(not(feature = "embree"))]
-            Built::Never(n, _) => match *n {},
+            Built::Rust(p) => p.memory_bytes(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::{Agreement, same_closest};
+    use crate::scene;
+    use envoy::Vec3;
+    use envoy::rays::RayKind;
+
+    /// Rays of every standard kind plus shadow rays (from Envoy SAH's primary hits), and
+    /// Envoy SAH's closest hits for each set.
+    fn workload(
+        mesh: &TriangleMesh<'static>,
+        pool: &rayon::ThreadPool,
+    ) -> Vec<(Vec<Ray>, Vec<Hit>)> {
+        let bvh = TriangleBvh::build(mesh, &BuildOptions::with_builder(Builder::Sah));
+        let mut sets: Vec<Vec<Ray>> = [RayKind::Primary, RayKind::Incoherent, RayKind::Center]
+            .iter()
+            .map(|&k| scene::standard_rays(k, mesh, 3000, 7))
+            .collect();
+        let mut primary_hits = vec![Hit::MISS; sets[0].len()];
+        pool.install(|| bvh.intersect_batch(&sets[0], &mut primary_hits));
+        sets.push(scene::shadow_rays(mesh, &sets[0], &primary_hits));
+        sets.into_iter()
+            .map(|rays| {
+                let mut hits = vec![Hit::MISS; rays.len()];
+                pool.install(|| bvh.intersect_batch(&rays, &mut hits));
+                (rays, hits)
+            })
+            .collect()
+    }
+
+    /// Every peer this binary has (with all features: Embree and the Rust crates, every
+    /// preset) agrees with Envoy SAH on a sphere and a triangle soup: closest-hit hit/miss and
+    /// `t` within the report's tolerance, any-hit hit/miss, on at least 99.5% of the rays of
+    /// each set, and the same triangle for at least 99% of the rays both hit.
+    #[test]
+    fn every_peer_agrees_with_envoy() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for (name, mesh) in [
+            ("sphere", envoy::procedural::sphere(24, 48)),
+            ("soup", scene::triangle_soup(3000, 11)),
+        ] {
+            let work = workload(&mesh, &pool);
+            let peers = Peer::available();
+            let prep = Prepared::new(&mesh, &peers);
+            let ctx = Context::new(2, &peers, "").unwrap();
+            for &peer in &peers {
+                let built = Built::build(peer, &prep, &ctx).unwrap();
+                for (j, (rays, reference)) in work.iter().enumerate() {
+                    let mut closest = vec![Hit::MISS; rays.len()];
+                    let mut any = vec![Hit::MISS; rays.len()];
+                    built.intersect(&ctx.pool, rays, &mut closest);
+                    built.occluded(&ctx.pool, rays, &mut any);
+                    let a = Agreement::check(reference, &closest, &any);
+                    let what = format!("{} on {name}, set {j}", peer.name());
+                    assert!(a.rays > 100, "{what}: too few rays");
+                    assert!(
+                        a.worst_fraction() >= 0.995,
+                        "{what}: closest {} / any {} of {} disagree",
+                        a.closest,
+                        a.any,
+                        a.rays
+                    );
+                    let both: Vec<usize> = (0..rays.len())
+                        .filter(|&i| reference[i].is_hit() && closest[i].is_hit())
+                        .collect();
+                    let same_prim = both
+                        .iter()
+                        .filter(|&&i| reference[i].prim == closest[i].prim)
+                        .count();
+                    assert!(
+                        same_prim as f64 >= 0.99 * both.len() as f64,
+                        "{what}: {same_prim} of {} hits on the same triangle",
+                        both.len()
+                    );
+                    for &i in &both {
+                        if reference[i].prim == closest[i].prim
+                            && same_closest(&reference[i], &closest[i])
+                        {
+                            // Same triangle, same t: the barycentrics match too.
+                            assert!(
+                                (reference[i].u - closest[i].u).abs() < 1e-3
+                                    && (reference[i].v - closest[i].v).abs() < 1e-3,
+                                "{what}: ray {i}: {:?} vs {:?}",
+                                reference[i],
+                                closest[i]
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Invalid rays miss, and an empty or one-triangle mesh builds and answers, for every peer.
+    #[test]
+    fn peers_handle_odd_input() {
+        let tri = TriangleMesh::new(
+            vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            vec![[0, 1, 2]],
+        )
+        .unwrap();
+        let empty = TriangleMesh::new(vec![], vec![]).unwrap();
+        let hit = Ray::new(Vec3::new(0.25, 0.25, -2.0), Vec3::new(0.0, 0.0, 2.0));
+        let back = Ray::new(Vec3::new(0.25, 0.25, 2.0), Vec3::new(0.0, 0.0, -1.0));
+        let short = Ray::segment(hit.origin, hit.dir, 0.0, 0.5);
+        let late = Ray::segment(hit.origin, hit.dir, 1.5, 10.0);
+        let nan = Ray::new(Vec3::new(f32::NAN, 0.0, 0.0), Vec3::new(0.0, 0.0, 1.0));
+        let zero = Ray::new(Vec3::ZERO, Vec3::ZERO);
+        let rays = [hit, back, short, late, nan, zero];
+        let peers = Peer::available();
+        for (mesh, expect) in [
+            (&tri, [true, true, false, false, false, false]),
+            (&empty, [false; 6]),
+        ] {
+            let prep = Prepared::new(mesh, &peers);
+            let ctx = Context::new(1, &peers, "").unwrap();
+            for &peer in &peers {
+                let built = Built::build(peer, &prep, &ctx).unwrap();
+                let mut closest = [Hit::MISS; 6];
+                let mut any = [Hit::MISS; 6];
+                built.intersect(&ctx.pool, &rays, &mut closest);
+                built.occluded(&ctx.pool, &rays, &mut any);
+                let name = peer.name();
+                assert_eq!(closest.map(|h| h.is_hit()), expect, "{name} closest");
+                assert_eq!(any.map(|h| h.is_hit()), expect, "{name} any-hit");
+                if expect[0] {
+                    assert_eq!((closest[0].prim, closest[0].t), (0, 1.0), "{name}");
+                    assert!((closest[1].t - 2.0).abs() < 1e-6, "{name}");
+                }
+                let _ = built.counters(&ctx.pool, &rays);
+                let _ = built.memory_bytes();
+            }
+        }
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for p in Peer::available() {
+            assert_eq!(Peer::parse_list(&p.name()).unwrap(), vec![p]);
+        }
+        assert!(Peer::parse_list("nope").is_err());
     }
 }

@@ -72,6 +72,48 @@ pub fn same_closest(reference: &Hit, h: &Hit) -> bool {
     }
 }
 
+/// Work counters over one ray set: nodes visited (where the peer's traversal lets them be
+/// seen) and triangle tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Work {
+    /// Rays traced.
+    pub rays: u64,
+    /// Nodes visited (Envoy: entered; parry: box tested), `None` where the peer hides them.
+    pub nodes: Option<u64>,
+    /// Triangle tests.
+    pub tris: u64,
+}
+
+impl Work {
+    /// Nodes per ray, where known.
+    pub fn nodes_per_ray(&self) -> Option<f64> {
+        self.nodes.map(|n| per_ray(n, self.rays))
+    }
+
+    /// Triangle tests per ray.
+    pub fn tris_per_ray(&self) -> f64 {
+        per_ray(self.tris, self.rays)
+    }
+}
+
+impl From<RayStats> for Work {
+    fn from(s: RayStats) -> Self {
+        Work {
+            rays: s.rays,
+            nodes: Some(s.nodes_visited),
+            tris: s.primitives_tested,
+        }
+    }
+}
+
+fn per_ray(n: u64, rays: u64) -> f64 {
+    if rays == 0 {
+        0.0
+    } else {
+        n as f64 / rays as f64
+    }
+}
+
 /// The median of some samples (0 for none).
 pub fn median(samples: &[f64]) -> f64 {
     if samples.is_empty() {
@@ -109,10 +151,10 @@ pub struct SetResult {
     pub any_ms: Vec<f64>,
     /// Rays with a closest hit (last repetition).
     pub hits: usize,
-    /// Envoy's closest-hit work counters.
-    pub closest_work: Option<RayStats>,
-    /// Envoy's any-hit work counters.
-    pub any_work: Option<RayStats>,
+    /// Closest-hit work counters (Envoy, and the crates that expose them).
+    pub closest_work: Option<Work>,
+    /// Any-hit work counters.
+    pub any_work: Option<Work>,
     /// Agreement with the reference (last repetition).
     pub agreement: Agreement,
 }
@@ -196,7 +238,7 @@ fn mib(bytes: usize) -> String {
 /// The Markdown report: a header, then per mesh the build, trace, work and agreement tables.
 pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "# Envoy vs Embree — {} — {}\n", info.date, info.machine);
+    let _ = writeln!(s, "# Envoy vs peers — {} — {}\n", info.date, info.machine);
     let _ = writeln!(s, "Command:\n\n```sh\n{}\n```\n", info.command);
     let _ = writeln!(
         s,
@@ -206,7 +248,9 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
          offset 1e-4 × diagonal along the geometric normal. Build = a fresh structure over \
          the mesh (Envoy: `TriangleBvh::build`; Embree: new scene + shared buffers + commit). \
          Trace = the whole batch on a rayon pool of the same thread count (Embree: one \
-         `rtcIntersect1`/`rtcOccluded1` call per ray, or 16-ray packets for `-p16`).",
+         `rtcIntersect1`/`rtcOccluded1` call per ray, or 16-ray packets for `-p16`; the other \
+         Rust crates: one query per ray, 256 rays per rayon task). SVG plots of the same rows \
+         are written beside the report with `--out`.",
         info.reps, info.warmup, info.count, info.seed
     );
     for n in &info.notes {
@@ -262,7 +306,9 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
         if !work.is_empty() {
             let _ = writeln!(
                 s,
-                "\nWork per ray (Envoy): nodes visited / triangles tested, closest-hit; then any-hit:\n"
+                "\nWork per ray: nodes visited / triangles tested, closest-hit; then any-hit (nodes \
+                 n/a where the crate's traversal does not expose them; parry counts box tests, \
+                 Envoy nodes entered):\n"
             );
             let mut head = "| peer |".to_string();
             let mut rule = "|---|".to_string();
@@ -284,9 +330,9 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
                             s,
                             " {} |",
                             fmt_opt(w, |w| format!(
-                                "{:.1} / {:.1}",
-                                w.nodes_per_ray(),
-                                w.primitives_per_ray()
+                                "{} / {:.1}",
+                                fmt_opt(w.nodes_per_ray(), |n| format!("{n:.1}")),
+                                w.tris_per_ray()
                             ))
                         );
                     }
@@ -369,10 +415,10 @@ pub fn csv(rows: &[Row]) -> String {
                 median(&x.any_ms),
                 x.any_mrays(),
                 x.hits,
-                opt(x.closest_work.map(|w| w.nodes_per_ray())),
-                opt(x.closest_work.map(|w| w.primitives_per_ray())),
-                opt(x.any_work.map(|w| w.nodes_per_ray())),
-                opt(x.any_work.map(|w| w.primitives_per_ray())),
+                opt(x.closest_work.and_then(|w| w.nodes_per_ray())),
+                opt(x.closest_work.map(|w| w.tris_per_ray())),
+                opt(x.any_work.and_then(|w| w.nodes_per_ray())),
+                opt(x.any_work.map(|w| w.tris_per_ray())),
                 x.agreement.closest,
                 x.agreement.any,
                 x.agreement.closest_fraction(),

@@ -97,10 +97,12 @@ impl Peer {
 
     /// The peers from other Rust crates compiled in, in report order; `all` adds every
     /// obvhs preset.
+    // Each crate's block is compiled only with its feature: with one feature the pushes could
+    // be a `vec![]`, with none `v` need not be mutable.
+    #[allow(clippy::vec_init_then_push)]
     fn rust_crates(all: bool) -> Vec<Peer> {
         let _ = all;
-        // Each crate's block is compiled only with its feature, hence the lint allowances.
-        #[allow(unused_mut, clippy::vec_init_then_push)]
+        #[allow(unused_mut)]
         let mut v = Vec::new();
         #[cfg(feature = "obvhs")]
         {

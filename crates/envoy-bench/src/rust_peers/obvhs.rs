@@ -8,6 +8,13 @@
 //! versions intersect the child boxes with SIMD), with the crate's own two-sided Möller–Trumbore
 //! `Triangle::intersect`. The crate parallelises its build with rayon on the calling pool (its
 //! `parallel` feature), so `--threads` controls it like Envoy's.
+//!
+//! Known disagreement: on the bunny's incoherent rays (origins inside the bounds) the CWBVH
+//! layout misses a few hits a few 1e-5 from the ray origin (about 1 ray in 10^4), which the
+//! BVH2 layout, with the same triangle test, finds; so it is the CWBVH traversal (its
+//! quantised child boxes or its box test near `t = 0`), not the triangle test. The smoke
+//! run's 99.9% threshold holds. The CWBVH traversal stack holds 32 entries and saturates
+//! (does not panic) on deeper trees.
 
 use super::{Counted, RayPeer, hit_record};
 use envoy::{Hit, Ray, TriangleMesh};

@@ -14,6 +14,7 @@
 mod aabb;
 mod isa;
 mod lane;
+mod prefetch;
 pub mod simd;
 mod vec3;
 #[cfg(all(
@@ -25,6 +26,7 @@ pub mod x86;
 pub use aabb::Aabb;
 pub use isa::{AvailableIsa, ISA_ENV_VAR, Isa, ParseIsaError};
 pub use lane::Lane;
+pub use prefetch::prefetch;
 pub use simd::{F32x4, F32x8, F32x16, Float, M32x4, M32x8, M32x16, Mask};
 pub use vec3::{Axis, Vec3};
 

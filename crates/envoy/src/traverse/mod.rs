@@ -83,4 +83,8 @@ pub(crate) trait LeafQuery {
         let _ = first;
         count
     }
+    /// Hints that the leaf starting at `first` will be tested soon (default: nothing).
+    fn prefetch_leaf(&self, first: u32) {
+        let _ = first;
+    }
 }

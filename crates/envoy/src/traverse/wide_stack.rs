@@ -18,7 +18,7 @@ use super::{Counters, LeafQuery};
 use crate::Ray;
 use crate::build::MAX_TREE_DEPTH;
 use crate::bvh::{ChildRef, WideNode};
-use envoy_math::{Float, Mask, gamma};
+use envoy_math::{Float, Mask, gamma, prefetch};
 use std::mem::MaybeUninit;
 
 /// Relative widening of slab distances (see the binary traversal's `SLACK`).
@@ -105,6 +105,7 @@ pub(crate) fn traverse_wide<B, const W: usize, Q, C>(
             mask &= mask - 1;
             if mask == 0 {
                 let (a, f) = if d[c1] < d[c0] { (c1, c0) } else { (c0, c1) };
+                prefetch_ref(nodes, query, node.children[f]);
                 stack[sp] = MaybeUninit::new((node.children[f], d[f]));
                 sp += 1;
                 cur = node.children[a];
@@ -114,12 +115,14 @@ pub(crate) fn traverse_wide<B, const W: usize, Q, C>(
             // decrease towards the top (the nearest is popped first).
             let base = sp;
             for c in [c0, c1] {
+                prefetch_ref(nodes, query, node.children[c]);
                 stack[sp] = MaybeUninit::new((node.children[c], d[c]));
                 sp += 1;
             }
             while mask != 0 {
                 let c = mask.trailing_zeros() as usize;
                 mask &= mask - 1;
+                prefetch_ref(nodes, query, node.children[c]);
                 stack[sp] = MaybeUninit::new((node.children[c], d[c]));
                 sp += 1;
             }
@@ -159,5 +162,16 @@ pub(crate) fn traverse_wide<B, const W: usize, Q, C>(
                 break;
             }
         }
+    }
+}
+
+/// Starts loading what `r` refers to (a node, or a leaf's first pack), for an entry that is
+/// pushed now and visited later: its memory latency then overlaps the work in between.
+#[inline(always)]
+fn prefetch_ref<const W: usize, Q: LeafQuery>(nodes: &[WideNode<W>], query: &Q, r: ChildRef) {
+    if r.is_leaf() {
+        query.prefetch_leaf(r.packs().0 as u32);
+    } else if let Some(n) = nodes.get(r.index()) {
+        prefetch(n);
     }
 }

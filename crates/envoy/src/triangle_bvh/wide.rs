@@ -97,6 +97,13 @@ impl<L: Float<Array = [f32; P]>, const P: usize, const ANY: bool> LeafQuery
     }
 
     #[inline(always)]
+    fn prefetch_leaf(&self, first: u32) {
+        if let Some(p) = self.packs.get(first as usize) {
+            envoy_math::prefetch(p);
+        }
+    }
+
+    #[inline(always)]
     fn leaf_primitives(&self, first: u32, count: u32) -> u32 {
         self.packs[first as usize..(first + count) as usize]
             .iter()

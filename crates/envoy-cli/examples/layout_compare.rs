@@ -62,7 +62,10 @@ fn main() {
             }
             for (i, (name, b)) in configs.iter().enumerate() {
                 ms[i].sort_by(f64::total_cmp);
-                let s: RayStats = b.intersect_batch_counted(&rays[..100_000], &mut hits[..100_000]);
+                // Work counted on every tenth ray (an image's rows differ: sample them all).
+                let sub: Vec<_> = rays.iter().step_by(10).copied().collect();
+                let mut sub_hits = vec![Hit::MISS; sub.len()];
+                let s: RayStats = b.intersect_batch_counted(&sub, &mut sub_hits);
                 println!(
                     "{kind:<11} {name:<12} median {:6.2} Mrays/s  nodes/ray {:5.1}  tris/ray {:5.1}",
                     1e3 / ms[i][reps / 2],

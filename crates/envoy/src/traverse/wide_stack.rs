@@ -25,11 +25,204 @@ use std::mem::MaybeUninit;
 const SLACK: f32 = 2.0 * gamma(3);
 
 /// Stack entries: at most `W − 1` pending per level plus one node's full set of children.
-const STACK_SIZE: usize = MAX_TREE_DEPTH as usize * 7 + 8;
+pub(crate) const STACK_SIZE: usize = MAX_TREE_DEPTH as usize * 7 + 8;
+
+/// A pending subtree and its entry distance.
+pub(crate) type StackEntry = (ChildRef, f32);
+
+/// A traversal stack; entries below the traversal's `sp` are initialised.
+pub(crate) type Stack = [MaybeUninit<StackEntry>; STACK_SIZE];
+
+/// A fresh, uninitialised stack (nothing is written until pushed).
+#[inline(always)]
+pub(crate) const fn new_stack() -> Stack {
+    [const { MaybeUninit::uninit() }; STACK_SIZE]
+}
+
+/// One ray's walk through a wide tree, advanced one node or leaf at a time by
+/// [`WideTraversal::step`]: the form that lets a batch interleave several rays, so that the
+/// memory latency of one ray's next node overlaps the work on the others (each step prefetches
+/// what the next step of the same ray reads).
+pub(crate) struct WideTraversal<B> {
+    /// Origin, per axis, in every lane.
+    o: [B; 3],
+    /// Reciprocal direction, per axis, in every lane.
+    id: [B; 3],
+    /// Per axis: the bounds side (0 = min row, 1 = max row) the ray enters by.
+    near_side: [usize; 3],
+    tmin: B,
+    /// What the next step visits.
+    cur: ChildRef,
+    /// Stack depth.
+    sp: usize,
+}
+
+impl<B: Float> WideTraversal<B> {
+    /// The walk of a valid ray ([`Ray::is_valid`]) from the root. `proof` is any value of `B`
+    /// (it proves `B`'s ISA is usable, so no operation needs a CPU check).
+    #[inline(always)]
+    pub(crate) fn new(proof: B, ray: &Ray) -> Self {
+        let inv = ray.dir.recip().to_array();
+        let org = ray.origin.to_array();
+        // Written out: `array::map` is not always inlined, and a call out of this ISA's code
+        // costs a `vzeroupper` and a reload of everything.
+        Self {
+            o: [
+                proof.splat_like(org[0]),
+                proof.splat_like(org[1]),
+                proof.splat_like(org[2]),
+            ],
+            id: [
+                proof.splat_like(inv[0]),
+                proof.splat_like(inv[1]),
+                proof.splat_like(inv[2]),
+            ],
+            near_side: [
+                inv[0].is_sign_negative() as usize,
+                inv[1].is_sign_negative() as usize,
+                inv[2].is_sign_negative() as usize,
+            ],
+            tmin: proof.splat_like(ray.tmin),
+            cur: ChildRef::node(0),
+            sp: 0,
+        }
+    }
+
+    /// Starts over for `ray` (valid), in place.
+    #[inline(always)]
+    pub(crate) fn restart(&mut self, proof: B, ray: &Ray) {
+        let inv = ray.dir.recip().to_array();
+        let org = ray.origin.to_array();
+        for a in 0..3 {
+            self.o[a] = proof.splat_like(org[a]);
+            self.id[a] = proof.splat_like(inv[a]);
+            self.near_side[a] = inv[a].is_sign_negative() as usize;
+        }
+        self.tmin = proof.splat_like(ray.tmin);
+        self.cur = ChildRef::node(0);
+        self.sp = 0;
+    }
+
+    /// Visits the current node (testing its children's boxes and choosing the next) or leaf
+    /// (handing it to `query`). Returns false when the walk is over: nothing is left that
+    /// could hold a closer hit, or, for an any-hit query, a hit was found. `nodes` must not be
+    /// empty and `stack` must be the one this walk started with.
+    #[inline(always)]
+    pub(crate) fn step<const W: usize, Q, C>(
+        &mut self,
+        nodes: &[WideNode<W>],
+        query: &mut Q,
+        counters: &mut C,
+        stack: &mut Stack,
+    ) -> bool
+    where
+        B: Float<Array = [f32; W]>,
+        Q: LeafQuery,
+        C: Counters,
+    {
+        counters.node_visited();
+        if self.cur.is_leaf() {
+            let (first, count) = self.cur.packs();
+            counters.primitives_tested(query.leaf_primitives(first as u32, count as u32));
+            if query.leaf(first as u32, count as u32) && Q::ANY_HIT {
+                return false;
+            }
+            return self.pop(query, stack);
+        }
+        let node = &nodes[self.cur.index()];
+        let proof = self.tmin;
+        let (o, id, ns) = (&self.o, &self.id, &self.near_side);
+        let b = &node.bounds;
+        let dist = |side: usize, a: usize| (proof.load_array_like(&b[side][a]) - o[a]) * id[a];
+        let near = dist(ns[0], 0).fast_max(
+            dist(ns[1], 1).fast_max(dist(ns[2], 2).fast_max(proof.splat_like(f32::NEG_INFINITY))),
+        );
+        let far = dist(1 - ns[0], 0).fast_min(
+            dist(1 - ns[1], 1)
+                .fast_min(dist(1 - ns[2], 2).fast_min(proof.splat_like(f32::INFINITY))),
+        );
+        // Scaling (not adding) keeps ±inf (parallel rays, empty slots) infinite.
+        let slack = proof.splat_like(SLACK);
+        let one = proof.splat_like(1.0);
+        let near = (near * (one - slack.copysign(near))).fast_max(self.tmin);
+        let far = (far * (one + slack.copysign(far))).fast_min(proof.splat_like(query.tmax()));
+        let mut mask = near.simd_le(far).bitmask();
+        if mask == 0 {
+            return self.pop(query, stack);
+        }
+        let d = near.to_array();
+        let c0 = mask.trailing_zeros() as usize;
+        mask &= mask - 1;
+        if mask == 0 {
+            self.cur = node.children[c0];
+            prefetch_ref(nodes, query, self.cur);
+            return true;
+        }
+        let c1 = mask.trailing_zeros() as usize;
+        mask &= mask - 1;
+        let mut sp = self.sp;
+        if mask == 0 {
+            let (a, f) = if d[c1] < d[c0] { (c1, c0) } else { (c0, c1) };
+            prefetch_ref(nodes, query, node.children[f]);
+            stack[sp] = MaybeUninit::new((node.children[f], d[f]));
+            self.sp = sp + 1;
+            self.cur = node.children[a];
+            prefetch_ref(nodes, query, self.cur);
+            return true;
+        }
+        // Three or more: push all, then insertion-sort the new entries so that distances
+        // decrease towards the top (the nearest is popped first).
+        let base = sp;
+        for c in [c0, c1] {
+            prefetch_ref(nodes, query, node.children[c]);
+            stack[sp] = MaybeUninit::new((node.children[c], d[c]));
+            sp += 1;
+        }
+        while mask != 0 {
+            let c = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            prefetch_ref(nodes, query, node.children[c]);
+            stack[sp] = MaybeUninit::new((node.children[c], d[c]));
+            sp += 1;
+        }
+        for i in base + 1..sp {
+            // SAFETY: `base..sp` were all written just above.
+            let e = unsafe { stack[i].assume_init() };
+            let mut j = i;
+            // SAFETY: `j - 1` is in `base..i`, written above.
+            while j > base && unsafe { stack[j - 1].assume_init().1 } < e.1 {
+                stack[j] = stack[j - 1];
+                j -= 1;
+            }
+            stack[j] = MaybeUninit::new(e);
+        }
+        sp -= 1;
+        self.sp = sp;
+        // SAFETY: `sp` is below the old `sp`: an entry written above.
+        self.cur = unsafe { stack[sp].assume_init().0 };
+        true
+    }
+
+    /// Continues with the nearest pending entry that can still hold a closer hit; false when
+    /// none is left.
+    #[inline(always)]
+    fn pop<Q: LeafQuery>(&mut self, query: &Q, stack: &Stack) -> bool {
+        while self.sp > 0 {
+            self.sp -= 1;
+            // SAFETY: entries below the old `sp` are initialised (the stack's invariant).
+            let (r, t) = unsafe { stack[self.sp].assume_init() };
+            if t <= query.tmax() {
+                self.cur = r;
+                return true;
+            }
+        }
+        false
+    }
+}
 
 /// Walks the wide tree `nodes` with `ray`, calling `query.leaf(first_pack, pack_count)` for each
-/// leaf reached, nearest first. `proof` is any value of `B` (it proves `B`'s ISA is usable, so
-/// loads inside the loop need no CPU check). The ray must be valid ([`Ray::is_valid`]).
+/// leaf reached, nearest first. `proof` is any value of `B` (see [`WideTraversal::new`]). The
+/// ray must be valid ([`Ray::is_valid`]).
 #[inline(always)]
 pub(crate) fn traverse_wide<B, const W: usize, Q, C>(
     proof: B,
@@ -42,127 +235,12 @@ pub(crate) fn traverse_wide<B, const W: usize, Q, C>(
     Q: LeafQuery,
     C: Counters,
 {
-    debug_assert!(W <= 8);
     if nodes.is_empty() {
         return;
     }
-    let inv = ray.dir.recip().to_array();
-    let org = ray.origin.to_array();
-    // Per axis: the bounds side (0 = min row, 1 = max row) the ray enters by.
-    let near_side: [usize; 3] = std::array::from_fn(|a| inv[a].is_sign_negative() as usize);
-    // Written out: `array::map` is not always inlined, and a call out of this ISA's code
-    // costs a `vzeroupper` and a reload of everything.
-    let o = [
-        proof.splat_like(org[0]),
-        proof.splat_like(org[1]),
-        proof.splat_like(org[2]),
-    ];
-    let id = [
-        proof.splat_like(inv[0]),
-        proof.splat_like(inv[1]),
-        proof.splat_like(inv[2]),
-    ];
-    let slack = proof.splat_like(SLACK);
-    let one = proof.splat_like(1.0);
-    let neg_inf = proof.splat_like(f32::NEG_INFINITY);
-    let pos_inf = proof.splat_like(f32::INFINITY);
-    let tmin = proof.splat_like(ray.tmin);
-
-    // Entries below `sp` are initialised.
-    let mut stack = [const { MaybeUninit::<(ChildRef, f32)>::uninit() }; STACK_SIZE];
-    let mut sp = 0usize;
-    let mut cur = ChildRef::node(0);
-    loop {
-        // Descend through nodes until a leaf, or until no child is hit.
-        let reached_leaf = loop {
-            if cur.is_leaf() {
-                break true;
-            }
-            let node = &nodes[cur.index()];
-            counters.node_visited();
-            let b = &node.bounds;
-            let dist = |side: usize, a: usize| (proof.load_array_like(&b[side][a]) - o[a]) * id[a];
-            let near = dist(near_side[0], 0)
-                .fast_max(dist(near_side[1], 1).fast_max(dist(near_side[2], 2).fast_max(neg_inf)));
-            let far = dist(1 - near_side[0], 0).fast_min(
-                dist(1 - near_side[1], 1).fast_min(dist(1 - near_side[2], 2).fast_min(pos_inf)),
-            );
-            // Scaling (not adding) keeps ±inf (parallel rays, empty slots) infinite.
-            let near = (near * (one - slack.copysign(near))).fast_max(tmin);
-            let far = (far * (one + slack.copysign(far))).fast_min(proof.splat_like(query.tmax()));
-            let mut mask = near.simd_le(far).bitmask();
-            if mask == 0 {
-                break false;
-            }
-            let d = near.to_array();
-            let c0 = mask.trailing_zeros() as usize;
-            mask &= mask - 1;
-            if mask == 0 {
-                cur = node.children[c0];
-                continue;
-            }
-            let c1 = mask.trailing_zeros() as usize;
-            mask &= mask - 1;
-            if mask == 0 {
-                let (a, f) = if d[c1] < d[c0] { (c1, c0) } else { (c0, c1) };
-                prefetch_ref(nodes, query, node.children[f]);
-                stack[sp] = MaybeUninit::new((node.children[f], d[f]));
-                sp += 1;
-                cur = node.children[a];
-                continue;
-            }
-            // Three or more: push all, then insertion-sort the new entries so that distances
-            // decrease towards the top (the nearest is popped first).
-            let base = sp;
-            for c in [c0, c1] {
-                prefetch_ref(nodes, query, node.children[c]);
-                stack[sp] = MaybeUninit::new((node.children[c], d[c]));
-                sp += 1;
-            }
-            while mask != 0 {
-                let c = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                prefetch_ref(nodes, query, node.children[c]);
-                stack[sp] = MaybeUninit::new((node.children[c], d[c]));
-                sp += 1;
-            }
-            for i in base + 1..sp {
-                // SAFETY: `base..sp` were all written just above.
-                let e = unsafe { stack[i].assume_init() };
-                let mut j = i;
-                // SAFETY: `j - 1` is in `base..i`, written above.
-                while j > base && unsafe { stack[j - 1].assume_init().1 } < e.1 {
-                    stack[j] = stack[j - 1];
-                    j -= 1;
-                }
-                stack[j] = MaybeUninit::new(e);
-            }
-            sp -= 1;
-            // SAFETY: `sp < ` the old `sp`, an entry written above.
-            cur = unsafe { stack[sp].assume_init().0 };
-        };
-        if reached_leaf {
-            counters.node_visited();
-            let (first, count) = cur.packs();
-            counters.primitives_tested(query.leaf_primitives(first as u32, count as u32));
-            if query.leaf(first as u32, count as u32) && Q::ANY_HIT {
-                return;
-            }
-        }
-        // Pop the nearest pending entry that can still hold a closer hit.
-        loop {
-            if sp == 0 {
-                return;
-            }
-            sp -= 1;
-            // SAFETY: entries below the old `sp` are initialised (the stack's invariant).
-            let (r, t) = unsafe { stack[sp].assume_init() };
-            if t <= query.tmax() {
-                cur = r;
-                break;
-            }
-        }
-    }
+    let mut stack = new_stack();
+    let mut walk = WideTraversal::new(proof, ray);
+    while walk.step(nodes, query, counters, &mut stack) {}
 }
 
 /// Starts loading what `r` refers to (a node, or a leaf's first pack), for an entry that is

@@ -1,0 +1,168 @@
+//! Every node layout on every instruction set of this machine (and the forced-scalar path)
+//! against the brute-force oracle, through single-ray queries and through batches — coherent
+//! batches (walked one ray at a time) and incoherent ones (walked interleaved), with invalid
+//! rays mixed in.
+
+mod common;
+
+use common::*;
+use envoy::intersect::BruteForce;
+use envoy::procedural::{MeshBuilder, sphere};
+use envoy::rays::{Pcg32, RayKind, generate_rays};
+use envoy::{
+    AvailableIsa, BuildOptions, Builder, Hit, Layout, Ray, TriangleBvh, TriangleMesh, Vec3,
+};
+
+/// A closed sphere, a torus and a ground plane: shared edges, nested shapes, thin slivers.
+fn scene() -> TriangleMesh<'static> {
+    let mut b = MeshBuilder::new();
+    b.sphere(Vec3::new(0.0, 1.0, 0.0), 1.0, 24, 40);
+    b.torus(Vec3::new(2.5, 0.6, 0.0), 0.8, 0.25, 30, 12);
+    b.ground(0.0, 8.0, 16);
+    b.build()
+}
+
+/// The standard ray sets plus hand-made invalid and clipped rays, interleaved so that every
+/// batch chunk holds some of them.
+fn rays(mesh: &TriangleMesh<'_>, n: usize) -> Vec<Ray> {
+    let bvh = TriangleBvh::build(mesh, &BuildOptions::default());
+    let mut rays = Vec::new();
+    for kind in RayKind::ALL {
+        rays.extend(generate_rays(kind, &bvh.bounds(), n, 3));
+    }
+    let mut rng = Pcg32::new(9);
+    let o = Vec3::new(0.3, 3.0, 0.2);
+    for i in (0..rays.len()).step_by(37) {
+        let bad = match (i / 37) % 5 {
+            0 => Ray::new(o, Vec3::ZERO),
+            1 => Ray::new(o, Vec3::new(f32::NAN, -1.0, 0.0)),
+            2 => Ray::segment(o, Vec3::new(0.0, -1.0, 0.0), 2.0, 1.0),
+            3 => Ray::segment(o, Vec3::new(0.0, -1.0, 0.0), 0.0, 1.5),
+            _ => Ray::new(o, rng.unit_vector()),
+        };
+        rays[i] = bad;
+    }
+    rays
+}
+
+fn check_layouts(mesh: &TriangleMesh<'_>, rays: &[Ray], builders: &[Builder]) {
+    let brute = BruteForce::new(mesh);
+    let want: Vec<Option<Hit>> = rays.iter().map(|r| oracle(&brute, r).unwrap()).collect();
+    for &builder in builders {
+        for &layout in Layout::ALL {
+            let opts = BuildOptions {
+                layout,
+                ..BuildOptions::with_builder(builder)
+            };
+            let mut bvh = TriangleBvh::build(mesh, &opts);
+            assert_eq!(bvh.layout(), layout);
+            check_tree(mesh, &bvh, &opts).unwrap();
+            if let Some(s) = bvh.wide_stats() {
+                assert_eq!(s.primitives, bvh.triangle_count(), "{s:?}");
+            }
+            let isas: Vec<AvailableIsa> = AvailableIsa::all().collect();
+            assert!(isas.contains(&AvailableIsa::scalar()));
+            let mut reference: Option<Vec<Hit>> = None;
+            for isa in isas {
+                bvh.set_isa(isa);
+                let what = format!("{builder}/{layout}/{}", isa.get().name());
+                for (ray, &w) in rays.iter().zip(&want) {
+                    if let Err(e) = check_ray_with(mesh, &bvh, ray, w) {
+                        panic!("{what}: {e}");
+                    }
+                }
+                let mut hits = vec![Hit::MISS; rays.len()];
+                bvh.intersect_batch(rays, &mut hits);
+                for (ray, h) in rays.iter().zip(&hits) {
+                    assert_eq!(
+                        h.to_option(),
+                        bvh.intersect(ray),
+                        "{what}: batch vs single, {ray:?}"
+                    );
+                }
+                let mut any = vec![Hit::MISS; rays.len()];
+                bvh.intersect_any_batch(rays, &mut any);
+                for (ray, (a, c)) in rays.iter().zip(any.iter().zip(&hits)) {
+                    assert_eq!(a.is_hit(), c.is_hit(), "{what}: any-hit batch, {ray:?}");
+                    assert_eq!(
+                        a.to_option(),
+                        bvh.intersect_any(ray),
+                        "{what}: any batch vs single"
+                    );
+                }
+                // Every ISA gives the same answers, bit for bit.
+                match &reference {
+                    None => reference = Some(hits),
+                    Some(r) => assert!(r == &hits, "{what}: differs from the first ISA"),
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn every_layout_and_isa_matches_brute_force() {
+    let mesh = scene();
+    let rays = rays(&mesh, 3000);
+    check_layouts(&mesh, &rays, Builder::ALL);
+}
+
+#[test]
+fn dense_sphere_with_rays_through_vertices_and_edges() {
+    // Rays from inside a closed sphere aimed exactly at its vertices and edge midpoints must
+    // hit (watertightness), in every layout.
+    let mesh = sphere(30, 50);
+    let mut rays = Vec::new();
+    for i in 0..mesh.triangle_count() {
+        let [a, b, _] = mesh.triangle(i);
+        for target in [a, (a + b) * 0.5] {
+            rays.push(Ray::new(
+                Vec3::new(0.01, -0.02, 0.03),
+                target - Vec3::new(0.01, -0.02, 0.03),
+            ));
+        }
+    }
+    for &layout in Layout::ALL {
+        let bvh = TriangleBvh::build(
+            &mesh,
+            &BuildOptions {
+                layout,
+                ..BuildOptions::default()
+            },
+        );
+        let mut hits = vec![Hit::MISS; rays.len()];
+        bvh.intersect_batch(&rays, &mut hits);
+        let missed = hits.iter().filter(|h| !h.is_hit()).count();
+        assert_eq!(
+            missed, 0,
+            "{layout}: {missed} rays passed between triangles"
+        );
+    }
+    check_layouts(&mesh, &rays[..4000], &[Builder::Binned]);
+}
+
+#[test]
+fn batches_with_one_valid_ray_or_none() {
+    let mesh = sphere(10, 16);
+    let bvh = TriangleBvh::build(&mesh, &BuildOptions::default());
+    let good = Ray::new(Vec3::new(0.0, 0.0, -5.0), Vec3::new(0.0, 0.0, 1.0));
+    let bad = Ray::new(Vec3::ZERO, Vec3::ZERO);
+    for n in [1, 2, 7, 8, 9, 17, 300] {
+        for valid_at in [None, Some(0), Some(n / 2), Some(n - 1)] {
+            let mut rays = vec![bad; n];
+            if let Some(i) = valid_at {
+                rays[i] = good;
+            }
+            let mut hits = vec![Hit::MISS; n];
+            let stats = bvh.intersect_batch_counted(&rays, &mut hits);
+            assert_eq!(stats.rays, n as u64);
+            for (i, h) in hits.iter().enumerate() {
+                assert_eq!(
+                    h.is_hit(),
+                    valid_at == Some(i),
+                    "n={n} valid={valid_at:?} i={i}"
+                );
+            }
+        }
+    }
+}

@@ -127,6 +127,12 @@ impl<L: Float<Array = [f32; P]>, const P: usize, const ANY: bool> LeafQuery
 /// and still fit their hot stack tops and rays in L1.
 const IN_FLIGHT: usize = 8;
 
+/// Trees smaller than this are walked one ray at a time whatever the rays: they stay in the
+/// last-level cache, where a miss costs too little for interleaving to repay its overhead
+/// (sponza, 66k triangles, 5 MiB, incoherent rays: 3.52 Mrays/s one by one, 3.28
+/// interleaved; the 1M-triangle sphere, 70 MiB: 1.92 one by one, 3.15 interleaved).
+const INTERLEAVE_MIN_BYTES: usize = 16 << 20;
+
 /// True when `rays` point in nearly the same direction (within about 25° of the first), as
 /// camera rays and shadow rays towards one light do. Those are traced one after the other:
 /// consecutive walks then follow nearly the same path, which the caches and the branch
@@ -193,7 +199,9 @@ fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, C>(
 {
     // One CPU check per chunk; every other `B` value derives from this one.
     let proof = B::splat(0.0);
-    if rays.len() == 1 || nodes.is_empty() || coherent(rays) {
+    let tree_bytes = std::mem::size_of_val(nodes) + std::mem::size_of_val(packs);
+    if rays.len() == 1 || nodes.is_empty() || tree_bytes < INTERLEAVE_MIN_BYTES || coherent(rays)
+    {
         for (ray, hit) in rays.iter().zip(hits) {
             counters.ray_traced();
             *hit = Hit::MISS;

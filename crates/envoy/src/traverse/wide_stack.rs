@@ -46,8 +46,14 @@ pub(crate) const fn new_stack() -> Stack {
 pub(crate) struct WideTraversal<B> {
     /// Origin, per axis, in every lane.
     o: [B; 3],
-    /// Reciprocal direction, per axis, in every lane.
-    id: [B; 3],
+    /// Reciprocal direction per axis, in every lane, for entry distances: scaled down by the
+    /// slack for rays with `tmin ≥ 0` (see [`WideTraversal::new`]), plain otherwise.
+    id_near: [B; 3],
+    /// The same for exit distances, scaled up by the slack.
+    id_far: [B; 3],
+    /// True for rays with `tmin < 0`: their distances are widened
+    /// after the fact, by magnitude.
+    widen_after: bool,
     /// Per axis: the bounds side (0 = min row, 1 = max row) the ray enters by.
     near_side: [usize; 3],
     tmin: B,
@@ -62,30 +68,18 @@ impl<B: Float> WideTraversal<B> {
     /// (it proves `B`'s ISA is usable, so no operation needs a CPU check).
     #[inline(always)]
     pub(crate) fn new(proof: B, ray: &Ray) -> Self {
-        let inv = ray.dir.recip().to_array();
-        let org = ray.origin.to_array();
-        // Written out: `array::map` is not always inlined, and a call out of this ISA's code
-        // costs a `vzeroupper` and a reload of everything.
-        Self {
-            o: [
-                proof.splat_like(org[0]),
-                proof.splat_like(org[1]),
-                proof.splat_like(org[2]),
-            ],
-            id: [
-                proof.splat_like(inv[0]),
-                proof.splat_like(inv[1]),
-                proof.splat_like(inv[2]),
-            ],
-            near_side: [
-                inv[0].is_sign_negative() as usize,
-                inv[1].is_sign_negative() as usize,
-                inv[2].is_sign_negative() as usize,
-            ],
-            tmin: proof.splat_like(ray.tmin),
+        let mut walk = Self {
+            o: [proof; 3],
+            id_near: [proof; 3],
+            id_far: [proof; 3],
+            widen_after: false,
+            near_side: [0; 3],
+            tmin: proof,
             cur: ChildRef::node(0),
             sp: 0,
-        }
+        };
+        walk.restart(proof, ray);
+        walk
     }
 
     /// Starts over for `ray` (valid), in place.
@@ -93,9 +87,24 @@ impl<B: Float> WideTraversal<B> {
     pub(crate) fn restart(&mut self, proof: B, ray: &Ray) {
         let inv = ray.dir.recip().to_array();
         let org = ray.origin.to_array();
+        // With `tmin ≥ 0` the slack can be folded into the reciprocal: an entry distance that
+        // matters is ≥ 0 and shrinks when scaled by `1 − SLACK`, an exit distance that matters
+        // is ≥ 0 and grows by `1 + SLACK`; a negative one stays negative either way, so it
+        // stays on the same side of `tmin`. The four roundings of `(b − o)·(1/d)(1 ± SLACK)`
+        // are within the slack. Rays that start behind their origin are widened after the
+        // subtraction instead (two extra operations per bound and node).
+        self.widen_after = ray.tmin < 0.0;
+        let (down, up) = if self.widen_after {
+            (1.0, 1.0)
+        } else {
+            (1.0 - SLACK, 1.0 + SLACK)
+        };
+        // Written out: `array::map` is not always inlined, and a call out of this ISA's code
+        // costs a `vzeroupper` and a reload of everything.
         for a in 0..3 {
             self.o[a] = proof.splat_like(org[a]);
-            self.id[a] = proof.splat_like(inv[a]);
+            self.id_near[a] = proof.splat_like(inv[a] * down);
+            self.id_far[a] = proof.splat_like(inv[a] * up);
             self.near_side[a] = inv[a].is_sign_negative() as usize;
         }
         self.tmin = proof.splat_like(ray.tmin);
@@ -131,21 +140,33 @@ impl<B: Float> WideTraversal<B> {
         }
         let node = &nodes[self.cur.index()];
         let proof = self.tmin;
-        let (o, id, ns) = (&self.o, &self.id, &self.near_side);
+        let (o, ns) = (&self.o, &self.near_side);
         let b = &node.bounds;
-        let dist = |side: usize, a: usize| (proof.load_array_like(&b[side][a]) - o[a]) * id[a];
-        let near = dist(ns[0], 0).fast_max(
-            dist(ns[1], 1).fast_max(dist(ns[2], 2).fast_max(proof.splat_like(f32::NEG_INFINITY))),
+        let dist = |side: usize, a: usize, id: &[B; 3]| {
+            (proof.load_array_like(&b[side][a]) - o[a]) * id[a]
+        };
+        let (idn, idf) = (&self.id_near, &self.id_far);
+        let near = dist(ns[0], 0, idn).fast_max(
+            dist(ns[1], 1, idn)
+                .fast_max(dist(ns[2], 2, idn).fast_max(proof.splat_like(f32::NEG_INFINITY))),
         );
-        let far = dist(1 - ns[0], 0).fast_min(
-            dist(1 - ns[1], 1)
-                .fast_min(dist(1 - ns[2], 2).fast_min(proof.splat_like(f32::INFINITY))),
+        let far = dist(1 - ns[0], 0, idf).fast_min(
+            dist(1 - ns[1], 1, idf)
+                .fast_min(dist(1 - ns[2], 2, idf).fast_min(proof.splat_like(f32::INFINITY))),
         );
-        // Scaling (not adding) keeps ±inf (parallel rays, empty slots) infinite.
-        let slack = proof.splat_like(SLACK);
-        let one = proof.splat_like(1.0);
-        let near = (near * (one - slack.copysign(near))).fast_max(self.tmin);
-        let far = (far * (one + slack.copysign(far))).fast_min(proof.splat_like(query.tmax()));
+        let (near, far) = if self.widen_after {
+            // Scaling (not adding) keeps ±inf (parallel rays, empty slots) infinite.
+            let slack = proof.splat_like(SLACK);
+            let one = proof.splat_like(1.0);
+            (
+                near * (one - slack.copysign(near)),
+                far * (one + slack.copysign(far)),
+            )
+        } else {
+            (near, far)
+        };
+        let near = near.fast_max(self.tmin);
+        let far = far.fast_min(proof.splat_like(query.tmax()));
         let mut mask = near.simd_le(far).bitmask();
         if mask == 0 {
             return self.pop(query, stack);
@@ -162,7 +183,11 @@ impl<B: Float> WideTraversal<B> {
         mask &= mask - 1;
         let mut sp = self.sp;
         if mask == 0 {
-            let (a, f) = if d[c1] < d[c0] { (c1, c0) } else { (c0, c1) };
+            let (a, f) = if !Q::ANY_HIT && d[c1] < d[c0] {
+                (c1, c0)
+            } else {
+                (c0, c1)
+            };
             prefetch_ref(nodes, query, node.children[f]);
             stack[sp] = MaybeUninit::new((node.children[f], d[f]));
             self.sp = sp + 1;
@@ -185,7 +210,10 @@ impl<B: Float> WideTraversal<B> {
             stack[sp] = MaybeUninit::new((node.children[c], d[c]));
             sp += 1;
         }
-        for i in base + 1..sp {
+        // Any-hit queries skip the sort: any hit ends them, so the order is only a guess, and
+        // not sorting is faster (sponza, one thread: shadow rays 25.6 → 34.5 Mrays/s,
+        // incoherent 4.7 → 5.9).
+        for i in if Q::ANY_HIT { sp..sp } else { base + 1..sp } {
             // SAFETY: `base..sp` were all written just above.
             let e = unsafe { stack[i].assume_init() };
             let mut j = i;

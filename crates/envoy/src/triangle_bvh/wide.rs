@@ -200,8 +200,7 @@ fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, C>(
     // One CPU check per chunk; every other `B` value derives from this one.
     let proof = B::splat(0.0);
     let tree_bytes = std::mem::size_of_val(nodes) + std::mem::size_of_val(packs);
-    if rays.len() == 1 || nodes.is_empty() || tree_bytes < INTERLEAVE_MIN_BYTES || coherent(rays)
-    {
+    if rays.len() == 1 || nodes.is_empty() || tree_bytes < INTERLEAVE_MIN_BYTES || coherent(rays) {
         for (ray, hit) in rays.iter().zip(hits) {
             counters.ray_traced();
             *hit = Hit::MISS;

@@ -4,7 +4,7 @@
 //! ```sh
 //! cargo run --release -p envoy-bench --features embree -- \
 //!     --mesh builtin:sphere --mesh ../shared/meshes/dragon.ply \
-//!     --rays primary,incoherent,center,shadow --threads 1,2 --count 1000000 --reps 5 \
+//!     --rays primary,incoherent,center,shadow,bounce --threads 1,2 --count 1000000 --reps 5 \
 //!     --out bench/results
 //! ```
 //!
@@ -48,17 +48,18 @@ struct Args {
     /// builtin:soup. Repeat for several meshes.
     #[arg(long, required = true)]
     mesh: Vec<String>,
-    /// Ray sets, comma-separated: primary, incoherent, center, shadow.
+    /// Ray sets, comma-separated: primary, incoherent, center, shadow, bounce (shadow and
+    /// bounce rays start at the primary rays' hits).
     #[arg(
         long,
-        default_value = "primary,incoherent,center,shadow",
+        default_value = "primary,incoherent,center,shadow,bounce",
         value_delimiter = ','
     )]
     rays: Vec<RaySet>,
     /// Thread counts, comma-separated (default: 1 and all cores).
     #[arg(long, value_delimiter = ',')]
     threads: Vec<usize>,
-    /// Rays per standard set (shadow rays: one per primary hit).
+    /// Rays per standard set (shadow and bounce rays: one per primary hit).
     #[arg(long, default_value_t = 1_000_000)]
     count: usize,
     /// Timed repetitions (medians are reported).
@@ -374,7 +375,7 @@ fn workload(
             sets.push((set, scene::standard_rays(kind, mesh, a.count, a.seed)));
         }
     }
-    if a.rays.contains(&RaySet::Shadow) {
+    if a.rays.contains(&RaySet::Shadow) || a.rays.contains(&RaySet::Bounce) {
         let sah = [Peer::Envoy(Builder::Sah, Layout::Bvh2)];
         let prep = Prepared::new(mesh, &sah);
         let ctx = Context::new(threads, &sah, "")?;
@@ -386,7 +387,13 @@ fn workload(
             .unwrap_or_else(|| scene::standard_rays(RayKind::Primary, mesh, a.count, a.seed));
         let mut hits = vec![Hit::MISS; primary.len()];
         built.intersect(&ctx.pool, &primary, &mut hits);
-        sets.push((RaySet::Shadow, scene::shadow_rays(mesh, &primary, &hits)));
+        if a.rays.contains(&RaySet::Shadow) {
+            sets.push((RaySet::Shadow, scene::shadow_rays(mesh, &primary, &hits)));
+        }
+        if a.rays.contains(&RaySet::Bounce) {
+            let bounce = scene::bounce_rays(mesh, &primary, &hits, a.seed);
+            sets.push((RaySet::Bounce, bounce));
+        }
     }
     // Keep the order the sets were named in.
     sets.sort_by_key(|(s, _)| a.rays.iter().position(|x| x == s));

@@ -245,7 +245,8 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
         "{} timed repetitions after {} warm-up; medians reported. Peers are interleaved within \
          each repetition (the starting peer rotates). Rays per standard set: {} (seed {}); \
          shadow rays: one per primary hit of Envoy's SAH tree, toward a point light, origin \
-         offset 1e-4 × diagonal along the geometric normal. Build = a fresh structure over \
+         offset 1e-4 × diagonal along the geometric normal; bounce rays: from the same hits, \
+         cosine-distributed about the normal (a diffuse bounce), same offset. Build = a fresh structure over \
          the mesh (Envoy: `TriangleBvh::build`; Embree: new scene + shared buffers + commit). \
          Trace = the whole batch on a rayon pool of the same thread count (Embree: one \
          `rtcIntersect1`/`rtcOccluded1` call per ray, or 16-ray packets for `-p16`; the other \

@@ -73,6 +73,10 @@ pub enum RaySet {
     /// From each primary hit toward a point light above the scene (any-hit is the query that
     /// matters): origin offset along the geometric normal, toward the camera's side.
     Shadow,
+    /// From each primary hit in a cosine-distributed random direction about the geometric
+    /// normal (the camera's side), origin offset as for shadow rays: a path tracer's first
+    /// diffuse bounce, incoherent but starting on the surface (as in tinybvh's benchmark).
+    Bounce,
 }
 
 impl RaySet {
@@ -81,6 +85,7 @@ impl RaySet {
         match self {
             RaySet::Standard(k) => k.name(),
             RaySet::Shadow => "shadow",
+            RaySet::Bounce => "bounce",
         }
     }
 }
@@ -97,9 +102,12 @@ impl FromStr for RaySet {
         if s.eq_ignore_ascii_case("shadow") {
             return Ok(RaySet::Shadow);
         }
+        if s.eq_ignore_ascii_case("bounce") {
+            return Ok(RaySet::Bounce);
+        }
         s.parse::<RayKind>()
             .map(RaySet::Standard)
-            .map_err(|e| format!("{e}, or shadow"))
+            .map_err(|e| format!("{e}, shadow or bounce"))
     }
 }
 
@@ -135,6 +143,43 @@ pub fn shadow_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit]) -> Ve
         .collect()
 }
 
+/// Diffuse bounce rays for the primary rays `primary` whose closest hits are `hits`: one per
+/// hit, leaving the surface on the side the primary ray came from, in a cosine-weighted
+/// direction (Malley's method: a uniform point on the unit disc lifted to the hemisphere),
+/// from a fixed seed.
+pub fn bounce_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit], seed: u64) -> Vec<Ray> {
+    let bounds = mesh.summary().bounds;
+    let eps = 1e-4 * bounds.extent().length();
+    let mut rng = envoy::rays::Pcg32::new(seed ^ 0xB0B0);
+    primary
+        .iter()
+        .zip(hits)
+        .filter(|(_, h)| h.is_hit())
+        .map(|(r, h)| {
+            let [a, b, c] = mesh.triangle(h.prim as usize);
+            let mut n = (b - a).cross(c - a).normalize();
+            if n.dot(r.dir) > 0.0 {
+                n = -n;
+            }
+            // An orthonormal frame about n (Duff et al. 2017).
+            let sign = 1.0f32.copysign(n.z);
+            let k = -1.0 / (sign + n.z);
+            let t1 = Vec3::new(
+                1.0 + sign * n.x * n.x * k,
+                sign * n.x * n.y * k,
+                -sign * n.x,
+            );
+            let t2 = Vec3::new(n.x * n.y * k, sign + n.y * n.y * k, -n.y);
+            let (u1, u2) = (rng.next_f32(), rng.next_f32());
+            let (radius, phi) = (u1.sqrt(), std::f32::consts::TAU * u2);
+            let (x, y) = (radius * phi.cos(), radius * phi.sin());
+            let z = (1.0 - u1).max(0.0).sqrt();
+            let dir = (t1 * x + t2 * y + n * z).normalize();
+            Ray::new(r.at(h.t) + n * eps, dir)
+        })
+        .collect()
+}
+
 /// The standard ray set `kind` for `mesh` (the same rays for every peer).
 pub fn standard_rays(kind: RayKind, mesh: &TriangleMesh<'_>, count: usize, seed: u64) -> Vec<Ray> {
     generate_rays(kind, &mesh.summary().bounds, count, seed)
@@ -149,7 +194,7 @@ mod tests {
         assert_eq!(mesh_name("../shared/meshes/dragon.ply"), "dragon");
         assert_eq!(mesh_name("x/bunny.ply.zst"), "bunny");
         assert_eq!(mesh_name("builtin:sphere"), "sphere");
-        for s in ["primary", "incoherent", "center", "shadow"] {
+        for s in ["primary", "incoherent", "center", "shadow", "bounce"] {
             assert_eq!(s.parse::<RaySet>().unwrap().name(), s);
         }
         assert!("nope".parse::<RaySet>().is_err());
@@ -190,5 +235,18 @@ mod tests {
             }
         }
         assert!(lit > 0);
+        // Bounce rays leave each facet on the camera's side: from a convex mesh they escape.
+        let bounce = bounce_rays(&mesh, &primary, &hits, 1);
+        assert_eq!(bounce.len(), shadow.len());
+        let hit_prims = hits.iter().filter(|h| h.is_hit()).map(|h| h.prim as usize);
+        for (r, prim) in bounce.iter().zip(hit_prims) {
+            assert!((r.dir.length() - 1.0).abs() < 1e-4);
+            let [a, b, c] = mesh.triangle(prim);
+            assert!(
+                (b - a).cross(c - a).dot(r.dir) > 0.0,
+                "leaves on the outside"
+            );
+            assert!(bvh.intersect(r).is_none());
+        }
     }
 }

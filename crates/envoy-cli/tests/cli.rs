@@ -173,6 +173,67 @@ fn rays_trace_hits_round_trip() {
 }
 
 #[test]
+fn every_layout_traces_the_same_hits() {
+    let dir = tempfile::tempdir().unwrap();
+    let rays = dir.path().join("i.rays");
+    let m = "builtin:sphere-small";
+    ok(&[
+        "rays",
+        "--mesh",
+        m,
+        "--kind",
+        "incoherent",
+        "--count",
+        "3000",
+        "--seed",
+        "5",
+        "--out",
+        rays.to_str().unwrap(),
+    ]);
+    let mut records = Vec::new();
+    for layout in ["bvh2", "bvh4", "bvh8"] {
+        let hits = dir.path().join(format!("{layout}.hits"));
+        let v = json(&ok(&[
+            "trace",
+            "--mesh",
+            m,
+            "--rays",
+            rays.to_str().unwrap(),
+            "--layout",
+            layout,
+            "--hits",
+            hits.to_str().unwrap(),
+            "--json",
+            "--verify",
+        ]));
+        assert_eq!(v["layout"], layout);
+        assert_eq!(v["verify_disagreements"], 0);
+        let s = json(&ok(&["stats", "--mesh", m, "--layout", layout, "--json"]));
+        assert_eq!(s["layout"], layout);
+        assert_eq!(s.get("wide").is_some(), layout != "bvh2", "{s}");
+        // t per ray (the hit triangle may differ only where two are hit at the same t).
+        let bytes = std::fs::read(&hits).unwrap();
+        let t: Vec<u32> = bytes
+            .chunks(16)
+            .map(|r| u32::from_le_bytes(r[0..4].try_into().unwrap()))
+            .collect();
+        records.push(t);
+    }
+    assert_eq!(records[0], records[1]);
+    assert_eq!(records[0], records[2]);
+    let err = fails(&[
+        "trace",
+        "--mesh",
+        m,
+        "--rays",
+        rays.to_str().unwrap(),
+        "--layout",
+        "bvh3",
+    ]);
+    assert!(err.contains("unknown layout 'bvh3'"), "{err}");
+}
+
+#[test]
 fn bad_rays_are_misses_not_crashes() {
     let dir = tempfile::tempdir().unwrap();
     let mesh = dir.path().join("octa.ply");

@@ -1,5 +1,6 @@
 //! Ray–triangle kernel throughput: triangle tests per second on one core, for every kernel ×
-//! pack width × available ISA, plus the plain scalar loops they are compared with.
+//! pack width × available ISA, plus the plain scalar loops they are compared with, and ray
+//! packets (N rays × 1 triangle, `packet-pluecker`).
 //!
 //! Time is this thread's CPU time (`CLOCK_THREAD_CPUTIME_ID` where available, wall time
 //! elsewhere), so other processes sharing the machine inflate it less than wall-clock time.
@@ -17,11 +18,12 @@
 use criterion::measurement::{Measurement, ValueFormatter};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use envoy::intersect::{
-    MollerTrumbore, PackDispatch, PackKernel, Pluecker, TrianglePack, Watertight, WatertightRay,
-    build_packs, intersect_moller_trumbore, intersect_packs, intersect_pluecker,
+    MollerTrumbore, PackDispatch, PackKernel, PacketHits, Pluecker, RayPacket, TrianglePack,
+    Watertight, WatertightRay, build_packs, intersect_moller_trumbore, intersect_packet_pluecker,
+    intersect_packs, intersect_pluecker,
 };
 use envoy::{Ray, Vec3};
-use envoy_math::AvailableIsa;
+use envoy_math::{AvailableIsa, F32x8, Float};
 use std::hint::black_box;
 
 /// Thread CPU time in nanoseconds.
@@ -225,7 +227,69 @@ fn bench_set(c: &mut Criterion<CpuTime>, name: &str, tris: &[[Vec3; 3]], rays: &
     packs::<Watertight, 4>(&mut g, tris, rays);
     packs::<Watertight, 8>(&mut g, tris, rays);
     packs::<Watertight, 16>(&mut g, tris, rays);
+    packets(&mut g, tris, rays);
     g.finish();
+}
+
+/// N rays × 1 triangle: each ray packet tested against every triangle (Plücker), per ISA.
+fn packets(
+    g: &mut criterion::BenchmarkGroup<'_, CpuTime>,
+    tris: &[[Vec3; 3]],
+    rays: &[(Vec3, Vec3)],
+) {
+    let rays: Vec<Ray> = rays.iter().map(|&(o, d)| Ray::new(o, d)).collect();
+    /// Closest hits of `rays` in packets of `C`, returning a checksum.
+    #[inline(always)]
+    fn run<C: Float>(rays: &[Ray], tris: &[[Vec3; 3]]) -> f32 {
+        let lanes = C::splat(0.0).to_array().as_ref().len();
+        let mut sum = 0.0;
+        for chunk in rays.chunks(lanes) {
+            let mut p = RayPacket::<C>::new(chunk);
+            let mut h = PacketHits::<C>::default();
+            for (k, tri) in tris.iter().enumerate() {
+                intersect_packet_pluecker(&mut p, &mut h, tri, k as u32);
+            }
+            sum += p
+                .tmax
+                .to_array()
+                .as_ref()
+                .iter()
+                .filter(|t| t.is_finite())
+                .sum::<f32>();
+        }
+        sum
+    }
+    g.bench_function("packet-pluecker/x8/scalar", |b| {
+        b.iter(|| black_box(run::<F32x8>(&rays, tris)))
+    });
+    #[cfg(target_arch = "x86_64")]
+    {
+        use envoy_math::x86::{F32x8Avx, F32x16Avx512, has_avx2, has_avx512};
+        /// # Safety
+        /// The CPU must support AVX2 and FMA.
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(rays: &[Ray], tris: &[[Vec3; 3]]) -> f32 {
+            run::<F32x8Avx>(rays, tris)
+        }
+        /// # Safety
+        /// The CPU must support AVX-512 F/BW/DQ/VL, AVX2 and FMA.
+        #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+        unsafe fn avx512(rays: &[Ray], tris: &[[Vec3; 3]]) -> f32 {
+            run::<F32x16Avx512>(rays, tris)
+        }
+        if has_avx2() {
+            g.bench_function("packet-pluecker/x8/avx2", |b| {
+                // SAFETY: AVX2 and FMA were detected just above.
+                b.iter(|| black_box(unsafe { avx2(&rays, tris) }))
+            });
+        }
+        if has_avx512() {
+            g.bench_function("packet-pluecker/x16/avx512", |b| {
+                // SAFETY: AVX-512 F/BW/DQ/VL, AVX2 and FMA were detected just above.
+                b.iter(|| black_box(unsafe { avx512(&rays, tris) }))
+            });
+        }
+    }
 }
 
 fn kernels(c: &mut Criterion<CpuTime>) {

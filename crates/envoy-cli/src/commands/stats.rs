@@ -41,10 +41,11 @@ pub fn run(a: &Args) -> Result<()> {
         })
     });
     let s = bvh.stats();
+    let wide = bvh.wide_stats();
     if a.json {
-        let v = serde_json::json!({
+        let mut v = serde_json::json!({
             "builder": a.builder.name(),
-            "layout": a.layout.name(),
+            "layout": bvh.layout().name(),
             "triangles": mesh.triangle_count(),
             "threads": pool.current_num_threads(),
             "build_ms": build_ms,
@@ -60,9 +61,21 @@ pub fn run(a: &Args) -> Result<()> {
             "sah_constants": { "traversal": 1.0, "intersection": 1.0 },
             "memory_bytes": s.memory_bytes,
         });
+        if let Some(w) = &wide {
+            v["wide"] = serde_json::json!({
+                "nodes": w.nodes,
+                "leaves": w.leaves,
+                "packs": w.packs,
+                "mean_children": w.mean_children,
+                "pack_fill": w.pack_fill,
+                "depth": w.depth,
+                "node_bytes": w.node_bytes,
+            });
+        }
         outln!("{v}");
     } else {
         outln!("builder            {}", a.builder);
+        outln!("layout             {}", bvh.layout());
         outln!("triangles          {}", mesh.triangle_count());
         outln!(
             "build              {build_ms:.1} ms ({:.2} Mprims/s, {} threads)",
@@ -76,6 +89,17 @@ pub fn run(a: &Args) -> Result<()> {
             s.leaves
         );
         outln!("depth              {}", s.depth);
+        if let Some(w) = &wide {
+            outln!(
+                "wide tree          {} nodes ({:.2} children each), depth {}, {} leaves, {} packs ({:.0}% full)",
+                w.nodes,
+                w.mean_children,
+                w.depth,
+                w.leaves,
+                w.packs,
+                100.0 * w.pack_fill
+            );
+        }
         outln!("mean leaf size     {:.2}", s.mean_leaf_size());
         outln!(
             "SAH cost           {:.3} (C_trav = 1, C_isect = 1)",

@@ -112,7 +112,7 @@ pub fn run(a: &Args) -> Result<()> {
     if a.json {
         let mut v = serde_json::json!({
             "builder": a.builder.name(),
-            "layout": a.layout.name(),
+            "layout": bvh.layout().name(),
             "mesh": a.mesh,
             "triangles": mesh.triangle_count(),
             "rays": rays.len(),

@@ -5,11 +5,13 @@
 //! Plücker form, watertight along shared edges) and [`intersect_moller_trumbore`] are kept as
 //! comparisons.
 //!
-//! The SIMD issue adds packs of triangles (1 ray × N) and packets of rays (N × 1) beside these;
-//! the scalar kernels stay as the reference every wide path is tested against.
+//! Beside them: packs of triangles (1 ray × N, [`TrianglePack`], the BVH leaves) and packets of
+//! rays (N rays × 1 triangle or box, [`RayPacket`]); the scalar kernels stay the reference every
+//! wide path is tested against.
 
 mod brute;
 mod pack;
+mod packet;
 mod triangle;
 mod watertight;
 
@@ -19,6 +21,10 @@ pub use pack::{
     TrianglePack, TrianglePack1, TrianglePack4, TrianglePack8, TrianglePack16, Watertight,
     build_packs, build_packs_with_ids, intersect_packs, intersect_packs_generic,
     intersect_packs_prepared, intersect_packs_prepared_generic, intersect_scalar_sequence,
+};
+pub use packet::{
+    PacketHits, RayPacket, intersect_packet_box, intersect_packet_moller_trumbore,
+    intersect_packet_pluecker,
 };
 pub use triangle::{TriangleHit, intersect_moller_trumbore, intersect_pluecker};
 pub use watertight::{WatertightRay, intersect_watertight};

@@ -1,0 +1,454 @@
+//! Ray packets: `N` rays against one triangle or one box at once, SIMD over the rays.
+//!
+//! The counterpart of [`super::TrianglePack`] (one ray × `N` triangles): here each lane of a
+//! [`Float`] type `C` is a different ray of a [`RayPacket`], and the triangle or box is
+//! broadcast. This is the form coherent rays (camera rays, shadow rays towards one light) are
+//! traced in by packet traversal, which tests one node's box against the whole packet.
+//!
+//! As with packs, every kernel performs lane by lane *exactly* the floating-point operations of
+//! its scalar twin — [`super::intersect_pluecker`], [`super::intersect_moller_trumbore`] and the
+//! traversal's
+//! conservative slab test — so a packet gives, ray by ray, bit-identical hits, misses, `t`, `u`
+//! and `v` to tracing its rays one at a time, on every width and ISA. Lanes whose ray is not
+//! valid ([`Ray::is_valid`]: NaN, zero direction, `tmin > tmax`) or that hold no ray are
+//! inactive: they never hit.
+
+#[cfg(test)]
+use super::triangle::{intersect_moller_trumbore, intersect_pluecker};
+use crate::Ray;
+use envoy_math::{Aabb, Float, Mask, Vec3, gamma};
+
+/// Relative widening of slab distances: the traversal's conservative box test.
+const SLACK: f32 = 2.0 * gamma(3);
+
+/// Up to `N` rays in structure-of-arrays form (`N` = the lane count of `C`).
+#[derive(Clone, Copy, Debug)]
+pub struct RayPacket<C: Float> {
+    /// Origins.
+    pub origin: Vec3<C>,
+    /// Directions.
+    pub dir: Vec3<C>,
+    /// `1 / dir`, per component (what the box test multiplies by).
+    pub inv_dir: Vec3<C>,
+    /// Near ends.
+    pub tmin: C,
+    /// Far ends: a kernel shrinks a lane's `tmax` to each hit it reports, so that later
+    /// triangles must be closer (ties go to the later triangle, as in a scalar leaf loop).
+    pub tmax: C,
+    /// Lanes holding a valid ray.
+    pub active: C::Mask,
+}
+
+impl<C: Float> RayPacket<C> {
+    /// The packet of `rays` (at most `N`; lanes past `rays.len()` are inactive). Panics when
+    /// given more rays than lanes.
+    pub fn new(rays: &[Ray]) -> Self {
+        let lanes = C::splat(0.0).to_array().as_ref().len();
+        assert!(rays.len() <= lanes, "{} rays for {lanes} lanes", rays.len());
+        let column = |f: &dyn Fn(&Ray) -> f32| {
+            let mut a = C::splat(0.0).to_array();
+            for (slot, r) in a.as_mut().iter_mut().zip(rays) {
+                *slot = f(r);
+            }
+            C::from_array(a)
+        };
+        let active = rays
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.is_valid())
+            .fold(0u64, |m, (i, _)| m | 1 << i);
+        let inv = |r: &Ray| r.dir.recip();
+        Self {
+            origin: Vec3::new(
+                column(&|r| r.origin.x),
+                column(&|r| r.origin.y),
+                column(&|r| r.origin.z),
+            ),
+            dir: Vec3::new(
+                column(&|r| r.dir.x),
+                column(&|r| r.dir.y),
+                column(&|r| r.dir.z),
+            ),
+            inv_dir: Vec3::new(
+                column(&|r| inv(r).x),
+                column(&|r| inv(r).y),
+                column(&|r| inv(r).z),
+            ),
+            tmin: column(&|r| r.tmin),
+            tmax: column(&|r| r.tmax),
+            active: C::Mask::from_bitmask(active),
+        }
+    }
+}
+
+/// Per-lane closest hits of a packet so far; lanes of a miss keep their initial values.
+#[derive(Clone, Copy, Debug)]
+pub struct PacketHits<C: Float> {
+    /// Weight of the second vertex.
+    pub u: C,
+    /// Weight of the third vertex.
+    pub v: C,
+    /// The hit triangle's id (`u32::MAX` for no hit yet).
+    pub prim: C::Index,
+}
+
+impl<C: Float> Default for PacketHits<C> {
+    fn default() -> Self {
+        let mut prim = C::Index::default();
+        prim.as_mut().fill(u32::MAX);
+        Self {
+            u: C::splat(0.0),
+            v: C::splat(0.0),
+            prim,
+        }
+    }
+}
+
+/// Records the lanes `ok` of a kernel's result in `packet` and `hits`.
+#[inline(always)]
+fn record<C: Float>(
+    packet: &mut RayPacket<C>,
+    hits: &mut PacketHits<C>,
+    ok: C::Mask,
+    (t, u, v): (C, C, C),
+    prim: u32,
+) {
+    packet.tmax = C::select(ok, t, packet.tmax);
+    hits.u = C::select(ok, u, hits.u);
+    hits.v = C::select(ok, v, hits.v);
+    let mut bits = ok.bitmask();
+    while bits != 0 {
+        hits.prim.as_mut()[bits.trailing_zeros() as usize] = prim;
+        bits &= bits - 1;
+    }
+}
+
+/// The watertight Plücker test of [`intersect_pluecker`] for every ray of `packet` against
+/// triangle `tri` (id `prim`): lanes that hit within `[tmin, tmax]` get `tmax = t` and their
+/// hit recorded in `hits`. Returns the lanes hit.
+#[inline(always)]
+pub fn intersect_packet_pluecker<C: Float>(
+    packet: &mut RayPacket<C>,
+    hits: &mut PacketHits<C>,
+    tri: &[Vec3; 3],
+    prim: u32,
+) -> C::Mask {
+    let s = packet.tmin;
+    let splat = |p: Vec3| Vec3::new(s.splat_like(p.x), s.splat_like(p.y), s.splat_like(p.z));
+    let d = packet.dir;
+    // Lane-wise the operations of `intersect_pluecker`, in the same order.
+    let v0 = splat(tri[0]) - packet.origin;
+    let v1 = splat(tri[1]) - packet.origin;
+    let v2 = splat(tri[2]) - packet.origin;
+    let e0 = v2 - v0;
+    let e1 = v0 - v1;
+    let e2 = v1 - v2;
+    let u = e0.cross(v2 + v0).dot(d);
+    let v = e1.cross(v0 + v1).dot(d);
+    let w = e2.cross(v1 + v2).dot(d);
+    let uvw = u + v + w;
+    let eps = s.splat_like(f32::EPSILON) * uvw.abs();
+    // The scalar's NaN-ignoring `min`/`max`: where u, v or w is NaN, `eps` is NaN and both
+    // comparisons fail whichever operand the lane operation keeps.
+    let lo = u.fast_min(v).fast_min(w);
+    let hi = u.fast_max(v).fast_max(w);
+    let inside = packet.active & (lo.simd_ge(-eps) | hi.simd_le(eps));
+    if inside.none() {
+        return inside;
+    }
+    let ng = e2.cross(e1);
+    let den = ng.dot(d);
+    let zero = s.splat_like(0.0);
+    let t = v0.dot(ng) / den;
+    let ok = inside
+        & den.simd_ne(zero)
+        & uvw.simd_ne(zero)
+        & t.simd_ge(packet.tmin)
+        & t.simd_le(packet.tmax)
+        & t.abs().simd_lt(s.splat_like(f32::INFINITY));
+    if ok.none() {
+        return ok;
+    }
+    let one = s.splat_like(1.0);
+    let inv = one / uvw;
+    // `f32::clamp` exactly, NaN included.
+    let clamp = |x: C| {
+        let x = C::select(x.simd_lt(zero), zero, x);
+        C::select(x.simd_gt(one), one, x)
+    };
+    record(packet, hits, ok, (t, clamp(u * inv), clamp(v * inv)), prim);
+    ok
+}
+
+/// The Möller–Trumbore test of [`intersect_moller_trumbore`] (not watertight) for every ray of
+/// `packet` against `tri`; as [`intersect_packet_pluecker`].
+#[inline(always)]
+pub fn intersect_packet_moller_trumbore<C: Float>(
+    packet: &mut RayPacket<C>,
+    hits: &mut PacketHits<C>,
+    tri: &[Vec3; 3],
+    prim: u32,
+) -> C::Mask {
+    let s = packet.tmin;
+    let splat = |p: Vec3| Vec3::new(s.splat_like(p.x), s.splat_like(p.y), s.splat_like(p.z));
+    let d = packet.dir;
+    let zero = s.splat_like(0.0);
+    let one = s.splat_like(1.0);
+    // Lane-wise the operations of `intersect_moller_trumbore`, in the same order.
+    let p0 = splat(tri[0]);
+    let e1 = splat(tri[1]) - p0;
+    let e2 = splat(tri[2]) - p0;
+    let p = d.cross(e2);
+    let det = e1.dot(p);
+    let ok = packet.active & det.abs().simd_gt(zero);
+    if ok.none() {
+        return ok;
+    }
+    let inv_det = one / det;
+    let sv = packet.origin - p0;
+    let u = sv.dot(p) * inv_det;
+    let ok = ok & u.simd_ge(zero) & u.simd_le(one);
+    let q = sv.cross(e1);
+    let v = d.dot(q) * inv_det;
+    let ok = ok & v.simd_ge(zero) & (u + v).simd_le(one);
+    let t = e2.dot(q) * inv_det;
+    let ok = ok & t.simd_ge(packet.tmin) & t.simd_le(packet.tmax);
+    if ok.any() {
+        record(packet, hits, ok, (t, u, v), prim);
+    }
+    ok
+}
+
+/// The traversal's conservative slab test for every ray of `packet` against box `b`: per lane,
+/// the entry distance into `b` when the ray meets it within `[tmin, tmax]`, else `+inf` (and
+/// `+inf` for inactive lanes). Lane by lane equal to the single-ray test of the BVH2 traversal:
+/// entry plane chosen by the direction's sign, `0·∞` NaNs dropped, distances widened by
+/// `2γ(3)` relative.
+#[inline(always)]
+pub fn intersect_packet_box<C: Float>(packet: &RayPacket<C>, b: &Aabb) -> C {
+    let s = packet.tmin;
+    let (o, id) = (packet.origin, packet.inv_dir);
+    let lo = b.min.to_array();
+    let hi = b.max.to_array();
+    let axis = |a: usize, o: C, i: C| {
+        let neg = i.sign_mask();
+        let (l, h) = (s.splat_like(lo[a]), s.splat_like(hi[a]));
+        let near = (C::select(neg, h, l) - o) * i;
+        let far = (C::select(neg, l, h) - o) * i;
+        (near, far)
+    };
+    let (nx, fx) = axis(0, o.x, id.x);
+    let (ny, fy) = axis(1, o.y, id.y);
+    let (nz, fz) = axis(2, o.z, id.z);
+    // `Lane::max`/`min` drop NaN operands, as `f32::max`/`min` do in the scalar test.
+    let near = nx.max(ny).max(nz);
+    let far = fx.min(fy).min(fz);
+    let one = s.splat_like(1.0);
+    let slack = s.splat_like(SLACK);
+    let near = (near * (one - slack.copysign(near))).max(packet.tmin);
+    let far = (far * (one + slack.copysign(far))).min(packet.tmax);
+    let hit = packet.active & near.simd_le(far);
+    C::select(hit, near, s.splat_like(f32::INFINITY))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::intersect::TriangleHit;
+    use crate::rays::Pcg32;
+    use crate::traverse::BoxRay;
+    use envoy_math::{F32x4, F32x8, F32x16};
+
+    fn pluecker_reference(ray: &Ray, tri: &[Vec3; 3]) -> Option<TriangleHit> {
+        intersect_pluecker(ray.origin, ray.dir, ray.tmin, ray.tmax, tri)
+    }
+
+    fn moller_trumbore_reference(ray: &Ray, tri: &[Vec3; 3]) -> Option<TriangleHit> {
+        intersect_moller_trumbore(ray.origin, ray.dir, ray.tmin, ray.tmax, tri)
+    }
+
+    type Kernel<C> =
+        fn(&mut RayPacket<C>, &mut PacketHits<C>, &[Vec3; 3], u32) -> <C as Float>::Mask;
+    type Reference = fn(&Ray, &[Vec3; 3]) -> Option<TriangleHit>;
+
+    /// Rays and triangles that exercise every branch: random, degenerate, parallel, through
+    /// vertices and edges, NaN and zero directions, clipped ranges, empty boxes.
+    fn cases(seed: u64) -> (Vec<Ray>, Vec<[Vec3; 3]>, Vec<Aabb>) {
+        let mut rng = Pcg32::new(seed);
+        let mut p =
+            || Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 4.0 - Vec3::splat(2.0);
+        let mut tris: Vec<[Vec3; 3]> = (0..40).map(|_| [p(), p(), p()]).collect();
+        let a = p();
+        tris.push([a, a, p()]); // zero area
+        tris.push([
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+        ]);
+        tris.push([
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+        ]);
+        let mut rays: Vec<Ray> = Vec::new();
+        for i in 0..600 {
+            let o = p() * 2.0;
+            let target = if i % 3 == 0 {
+                let t = tris[i % tris.len()];
+                if i % 2 == 0 {
+                    t[0]
+                } else {
+                    (t[0] + t[1]) * 0.5
+                }
+            } else {
+                p()
+            };
+            let mut r = Ray::new(o, target - o);
+            match i % 11 {
+                1 => r.tmax = 0.5,
+                2 => r.tmin = 0.7,
+                3 => r.dir.x = 0.0,
+                4 => r.dir = Vec3::new(-0.0, 0.0, 1.0),
+                5 => r.dir.y = f32::NAN,
+                6 => r.dir = Vec3::ZERO,
+                7 => r.tmin = -1.0,
+                _ => {}
+            }
+            rays.push(r);
+        }
+        // Rays in the z = 0 plane (parallel to the two flat triangles) and along their edge.
+        rays.push(Ray::new(
+            Vec3::new(-1.0, 0.5, 0.0),
+            Vec3::new(1.0, 0.0, 0.0),
+        ));
+        rays.push(Ray::new(
+            Vec3::new(-1.0, 2.0, 1.0),
+            Vec3::new(1.0, -1.0, -0.5),
+        ));
+        let mut boxes: Vec<Aabb> = tris
+            .iter()
+            .map(|t| Aabb::from_points(t.iter().copied()))
+            .collect();
+        boxes.push(Aabb::EMPTY);
+        boxes.push(Aabb::new(Vec3::ZERO, Vec3::new(1.0, 1.0, 0.0))); // flat
+        (rays, tris, boxes)
+    }
+
+    fn check<C: Float>() {
+        let lanes = C::splat(0.0).to_array().as_ref().len();
+        let (rays, tris, boxes) = cases(lanes as u64);
+        let (mut tri_hits, mut box_hits, mut box_misses) = (0, 0, 0);
+        for chunk in rays.chunks(lanes) {
+            let kernels: [(Kernel<C>, Reference); 2] = [
+                (intersect_packet_pluecker::<C>, pluecker_reference),
+                (
+                    intersect_packet_moller_trumbore::<C>,
+                    moller_trumbore_reference,
+                ),
+            ];
+            for (kernel, reference) in kernels {
+                // Closest hit over all triangles, packet vs one ray at a time.
+                let mut packet = RayPacket::<C>::new(chunk);
+                let mut hits = PacketHits::<C>::default();
+                for (k, tri) in tris.iter().enumerate() {
+                    kernel(&mut packet, &mut hits, tri, k as u32);
+                }
+                let tmax = packet.tmax.to_array();
+                let (u, v) = (hits.u.to_array(), hits.v.to_array());
+                for (i, ray) in chunk.iter().enumerate() {
+                    let mut r = *ray;
+                    let mut want = None;
+                    if r.is_valid() {
+                        for (k, tri) in tris.iter().enumerate() {
+                            if let Some(h) = reference(&r, tri) {
+                                r.tmax = h.t;
+                                want = Some((h, k as u32));
+                            }
+                        }
+                    }
+                    let prim = hits.prim.as_ref()[i];
+                    match want {
+                        None => assert_eq!(prim, u32::MAX, "lane {i}: {ray:?}"),
+                        Some((h, k)) => {
+                            tri_hits += 1;
+                            assert_eq!(prim, k, "lane {i}: {ray:?}");
+                            let got = [tmax.as_ref()[i], u.as_ref()[i], v.as_ref()[i]];
+                            assert_eq!(
+                                got.map(f32::to_bits),
+                                [h.t, h.u, h.v].map(f32::to_bits),
+                                "lane {i}: {ray:?}"
+                            );
+                        }
+                    }
+                }
+            }
+            // Boxes: the packet's entry distances equal the single-ray test's, bit for bit.
+            let packet = RayPacket::<C>::new(chunk);
+            for b in &boxes {
+                let got = intersect_packet_box(&packet, b).to_array();
+                for (i, ray) in chunk.iter().enumerate() {
+                    let want = if ray.is_valid() {
+                        BoxRay::new(ray).entry(b, ray.tmin, ray.tmax)
+                    } else {
+                        f32::INFINITY
+                    };
+                    assert_eq!(
+                        got.as_ref()[i].to_bits(),
+                        want.to_bits(),
+                        "lane {i}: {ray:?} vs {b:?}"
+                    );
+                    if want.is_finite() {
+                        box_hits += 1;
+                    } else {
+                        box_misses += 1;
+                    }
+                }
+            }
+        }
+        // The cases reach both outcomes of every test.
+        assert!(
+            tri_hits > 100 && box_hits > 1000 && box_misses > 1000,
+            "{tri_hits} {box_hits} {box_misses}"
+        );
+    }
+
+    #[test]
+    fn packets_match_single_rays_on_every_width_and_isa() {
+        check::<f32>();
+        check::<F32x4>();
+        check::<F32x8>();
+        check::<F32x16>();
+        #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+        {
+            use envoy_math::x86;
+            check::<x86::F32x4Sse>();
+            if x86::has_avx2() {
+                check::<x86::F32x8Avx>();
+            }
+            if x86::has_avx512() {
+                check::<x86::F32x16Avx512>();
+            }
+        }
+    }
+
+    #[test]
+    fn inactive_lanes_never_hit() {
+        let tri = [
+            Vec3::new(-1.0, -1.0, 1.0),
+            Vec3::new(1.0, -1.0, 1.0),
+            Vec3::new(0.0, 1.0, 1.0),
+        ];
+        let good = Ray::new(Vec3::ZERO, Vec3::new(0.0, 0.0, 1.0));
+        let rays = [good, Ray::new(Vec3::ZERO, Vec3::ZERO), good];
+        let mut p = RayPacket::<F32x8>::new(&rays);
+        let mut h = PacketHits::default();
+        let hit = intersect_packet_pluecker(&mut p, &mut h, &tri, 7);
+        assert_eq!(hit.bitmask(), 0b101);
+        assert_eq!(&h.prim.as_ref()[..4], &[7, u32::MAX, 7, u32::MAX]);
+        let d =
+            intersect_packet_box(&p, &Aabb::new(Vec3::splat(-1.0), Vec3::splat(2.0))).to_array();
+        assert_eq!(d.as_ref()[1], f32::INFINITY);
+        assert_eq!(d.as_ref()[5], f32::INFINITY);
+        assert_eq!(d.as_ref()[0], 0.0);
+    }
+}

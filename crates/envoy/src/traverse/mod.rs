@@ -7,7 +7,9 @@
 mod bvh2_stack;
 mod wide_stack;
 
-pub(crate) use bvh2_stack::{BoxRay, traverse_bvh2};
+#[cfg(test)]
+pub(crate) use bvh2_stack::BoxRay;
+pub(crate) use bvh2_stack::traverse_bvh2;
 pub(crate) use wide_stack::{Stack, WideTraversal, new_stack, traverse_wide};
 
 /// Where a traversal reports its work. `()` ignores everything at no cost.

@@ -1,65 +1,241 @@
 //! The linear BVH builder after Karras, "Maximizing Parallelism in the Construction of BVHs,
 //! Octrees, and k-d Trees" (HPG 2012) (`--builder lbvh`).
 //!
-//! 1. **Morton codes** of the box centres ([`super::morton`]), in parallel.
-//! 2. **Radix sort** of (code, primitive) pairs ([`super::radix_sort`]), in parallel.
-//! 3. **Binary radix tree**: with `n` sorted keys there are `n − 1` internal nodes, and node `i`
-//!    can find its own key range and split *independently of every other node*, so all are built
-//!    at once. `δ(i, j)` is the length of the common prefix of keys `i` and `j` (−1 outside the
-//!    array); equal keys fall back to comparing the indices `i` and `j` themselves, which makes
-//!    every key distinct (the paper's §4 tie-break). Node `i`'s range extends in direction
+//! 1. **Keys**: one pass finds the bounds of the box centres (and that every box is valid), a
+//!    second computes each primitive's Morton code ([`super::morton`]) and packs it with the
+//!    primitive's id into one integer, `code << 32 | id` (`u64` for 30-bit codes, `u128` for
+//!    63-bit ones).
+//! 2. **Radix sort** of those keys ([`super::radix_sort`]), in parallel. The ids are ascending
+//!    before the sort and the sort is stable, so the sorted keys are strictly increasing: the id
+//!    in the low bits is the paper's §4 tie-break for equal codes, and the common prefix of
+//!    keys `i` and `j` is simply `leading_zeros(key_i ^ key_j)`, with no branch for duplicates.
+//! 3. **Binary radix tree** (Karras §3–4): with `n` sorted keys there are `n − 1` internal
+//!    nodes, and node `i` finds its own key range and split *independently of every other
+//!    node*, so all are built at once. Node `i`'s range extends in direction
 //!    `d = sign(δ(i, i+1) − δ(i, i−1))`; its far end is found by exponential then binary search
-//!    for the last `j` with `δ(i, j) > δ(i, i−d)`, and its split by binary search for where the
-//!    prefix `δ(i, j)` of the whole range ends.
-//! 4. **Bounds, bottom-up**: every leaf walks towards the root; at each node an atomic counter
-//!    lets the first arriving child stop and the second compute the node's box (both children are
-//!    then done). No locks. The same pass computes the SAH cost of each subtree, for:
-//! 5. **Leaf collapse**: a radix tree has one primitive per leaf; a subtree of at most
-//!    `max_leaf_size` primitives becomes one leaf when the SAH says a leaf is cheaper
-//!    (`C_isect·N·A ≤ C_trav·A + cost(L) + cost(R)`).
-//! 6. **Emission** into the flat [`Bvh2`] layout, in parallel over disjoint subranges.
+//!    for the last `j` with `δ(i, j) > δ(i, i−d)`, and its split `γ` by binary search for where
+//!    the prefix `δ(i, j)` of the whole range ends. Comparisons of prefix lengths are done on
+//!    the xors themselves (`δ(i, j) > δ(i, k)` ⇔ `x_ij < highest_bit(x_ik)`), so the searches
+//!    never count leading zeros. Each node is stored *at its split* `γ` (splits are distinct,
+//!    one per node): that is where its children pair will live in the output.
+//! 4. **Bottom-up pass**: every leaf walks towards the root. At each internal node the first
+//!    arriving child leaves its box, SAH cost and shape in the node's child slot and stops; the
+//!    second finds both children done, computes the node's box and cost, decides whether the
+//!    subtree collapses into one leaf (at most `max_leaf_size` primitives and
+//!    `C_isect·N·A ≤ C_trav·A + cost(L) + cost(R)`), writes the finished children pair in its
+//!    output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
+//!    flag (no locks). Leaves are walked in chunks in ascending order, so a node whose range
+//!    lies inside one chunk is always reached first from its left child and then from its right
+//!    one by the same thread: only nodes spanning two chunks need the atomic flag. The
+//!    node-to-parent step uses the range alone (the parent's split is `hi` for a left child,
+//!    `lo − 1` for a right one), as in Apetrei, "Fast and Simple Agglomerative LBVH
+//!    Construction" (CGVC 2014), so no parent pointers are stored.
+//! 5. **Emission**: the children pair of the node split at `γ` is pair `γ` of an array of
+//!    `n − 1` pairs, i.e. the radix tree is already laid out like the flat [`Bvh2`]. Pairs
+//!    inside collapsed subtrees are dropped by one parallel prefix sum over "pair is live" flags
+//!    and one parallel copy, which also turns child split numbers into node indices. The
+//!    result is an in-order layout: each subtree's nodes are contiguous.
 //!
 //! Every phase is deterministic, so one thread and many give the same tree.
 
 use super::BuildOptions;
-use super::morton::{centroid_bounds, morton_codes};
-use super::radix_sort::radix_sort_pairs_with;
+use super::morton::{MortonBits, spread_bits_10_lookup, spread_bits_21};
+use super::radix_sort::{RadixKey, radix_sort_keys};
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Vec3};
-use std::sync::atomic::{AtomicU32, Ordering};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 
-/// A child reference in the radix tree: a leaf (sorted primitive position) or an internal node.
-const LEAF_BIT: u32 = 1 << 31;
-/// Subtrees with at least this many emitted nodes are emitted as separate rayon tasks.
-const PARALLEL_EMIT: usize = 1 << 12;
+/// Leaves per chunk of the bottom-up pass (see the module documentation, step 4).
+const CHUNK: usize = 1 << 12;
+/// Splits per block of the emission's prefix sum and copy.
+const EMIT_BLOCK: usize = 1 << 14;
+/// Set in a subtree's tag when it stays an internal node (the low bits are then its split).
+const INTERNAL: u32 = 1 << 31;
+/// The most primitives an LBVH holds: node tags keep one bit for [`INTERNAL`].
+pub(crate) const MAX_PRIMS: usize = (1 << 31) - 1;
 
 /// Phase timings of one LBVH build, in milliseconds (for the build benchmark).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LbvhTimings {
-    /// Centroid bounds and Morton codes.
+    /// Centroid bounds and Morton keys.
     pub morton_ms: f64,
-    /// Radix sort of (code, id) pairs.
+    /// Radix sort of the keys.
     pub sort_ms: f64,
-    /// Binary radix tree (internal node ranges and splits).
+    /// Binary radix tree (every internal node's range and split).
     pub tree_ms: f64,
-    /// Bottom-up bounds and SAH costs.
+    /// The bottom-up pass: bounds, SAH costs, leaf collapse and the nodes in output form.
     pub bounds_ms: f64,
-    /// Leaf collapse and emission into the flat layout.
+    /// Emission: dropping collapsed pairs and writing the flat node array.
     pub collapse_ms: f64,
+}
+
+/// A sorted LBVH key: a Morton code in the high bits, the primitive id in the low 32.
+pub(crate) trait LbvhKey: RadixKey + std::ops::BitXor<Output = Self> {
+    /// Code length.
+    const BITS: MortonBits;
+    /// Stands for the xor with a key outside the array: larger than every xor of two keys
+    /// (their top bit is never set), so `δ` there is smaller than anywhere inside, like the
+    /// paper's `δ = −1`.
+    const OUTSIDE: Self;
+    /// The key of primitive `id` whose centre lies in grid cell `q` (`q` < 2^bits-per-axis).
+    fn pack(q: [u32; 3], id: u32) -> Self;
+    /// The primitive id.
+    fn id(self) -> u32;
+    /// The highest set bit alone (`self` ≠ 0): `x < y.high_bit()` ⇔ `x` has more leading
+    /// zeros than `y`, i.e. a longer common prefix.
+    fn high_bit(self) -> Self;
+}
+
+impl LbvhKey for u64 {
+    const BITS: MortonBits = MortonBits::Bits30;
+    const OUTSIDE: Self = u64::MAX;
+    #[inline(always)]
+    fn pack(q: [u32; 3], id: u32) -> Self {
+        let code = spread_bits_10_lookup(q[0])
+            | (spread_bits_10_lookup(q[1]) << 1)
+            | (spread_bits_10_lookup(q[2]) << 2);
+        ((code as u64) << 32) | id as u64
+    }
+    #[inline(always)]
+    fn id(self) -> u32 {
+        self as u32
+    }
+    #[inline(always)]
+    fn high_bit(self) -> Self {
+        1 << (63 - self.leading_zeros())
+    }
+}
+
+impl LbvhKey for u128 {
+    const BITS: MortonBits = MortonBits::Bits63;
+    const OUTSIDE: Self = u128::MAX;
+    #[inline(always)]
+    fn pack(q: [u32; 3], id: u32) -> Self {
+        let s = |v: u32| spread_bits_21(v as u64);
+        let code = s(q[0]) | (s(q[1]) << 1) | (s(q[2]) << 2);
+        ((code as u128) << 32) | id as u128
+    }
+    #[inline(always)]
+    fn id(self) -> u32 {
+        self as u32
+    }
+    #[inline(always)]
+    fn high_bit(self) -> Self {
+        1 << (127 - self.leading_zeros())
+    }
+}
+
+/// A subtree as the bottom-up pass passes it on: box, SAH cost (un-normalised half-area units)
+/// and tag (`INTERNAL | split` for an internal node, else the primitive count of a leaf).
+#[derive(Clone, Copy)]
+struct Sub {
+    bounds: Aabb,
+    cost: f32,
+    tag: u32,
+}
+
+/// One node slot of a children pair, as eight `u32`s: the first child's [`Sub`] while the
+/// sibling is not done, then the finished [`Bvh2Node`] (whose `first` is still a split number
+/// for internal nodes). Atomics (relaxed loads and stores are plain moves) because the two
+/// children of a node may be finished by different threads; the flag swap orders them.
+#[derive(Default)]
+#[repr(C, align(32))]
+struct Slot([AtomicU32; 8]);
+
+/// The two children of one internal node, in one cache line.
+#[derive(Default)]
+#[repr(C, align(64))]
+struct Pair([Slot; 2]);
+
+impl Slot {
+    #[inline(always)]
+    fn store(&self, b: &Aabb, w6: u32, w7: u32) {
+        let v = [
+            b.min.x.to_bits(),
+            b.min.y.to_bits(),
+            b.min.z.to_bits(),
+            b.max.x.to_bits(),
+            b.max.y.to_bits(),
+            b.max.z.to_bits(),
+            w6,
+            w7,
+        ];
+        for (s, v) in self.0.iter().zip(v) {
+            s.store(v, Ordering::Relaxed);
+        }
+    }
+
+    #[inline(always)]
+    fn load(&self) -> (Aabb, u32, u32) {
+        let v = self.0.each_ref().map(|a| a.load(Ordering::Relaxed));
+        let f = |i: usize| f32::from_bits(v[i]);
+        (
+            Aabb::new(Vec3::new(f(0), f(1), f(2)), Vec3::new(f(3), f(4), f(5))),
+            v[6],
+            v[7],
+        )
+    }
+
+    #[inline(always)]
+    fn store_sub(&self, s: &Sub) {
+        self.store(&s.bounds, s.cost.to_bits(), s.tag);
+    }
+
+    #[inline(always)]
+    fn load_sub(&self) -> Sub {
+        let (bounds, cost, tag) = self.load();
+        Sub {
+            bounds,
+            cost: f32::from_bits(cost),
+            tag,
+        }
+    }
+
+    /// Stores child `s`, whose first primitive is `lo`, in output form.
+    #[inline(always)]
+    fn store_node(&self, s: &Sub, lo: u32) {
+        if s.tag & INTERNAL != 0 {
+            self.store(&s.bounds, s.tag & !INTERNAL, 0);
+        } else {
+            self.store(&s.bounds, lo, s.tag);
+        }
+    }
 }
 
 /// The LBVH's reusable buffers (see [`super::BuildScratch`]).
 #[derive(Default)]
 pub(crate) struct LbvhScratch {
-    keys: Vec<u64>,
-    keys_tmp: Vec<u64>,
-    /// Primitive boxes in sorted (Morton) order.
-    sorted_boxes: Vec<Aabb>,
-    ids_tmp: Vec<u32>,
-    radix_nodes: Vec<RadixNode>,
-    parents: Vec<AtomicU32>,
-    states: Vec<NodeState>,
-    visits: Vec<AtomicU32>,
+    keys30: Vec<u64>,
+    keys30_tmp: Vec<u64>,
+    keys63: Vec<u128>,
+    keys63_tmp: Vec<u128>,
+    /// Per split: the range of the internal node split there, `lo | hi << 32`, with
+    /// [`LEFT_CHILD`] set when the node is its parent's left child.
+    splits: Vec<AtomicU64>,
+    /// Per split: the bottom-up pass's arrival flag (see [`LbvhScratch::epoch`]).
+    flags: Vec<AtomicU32>,
+    /// This build's flag value: a node's flag holds it once a child has arrived, so the flags
+    /// never need clearing between builds.
+    epoch: u32,
+    /// Per split: the children pair (one more at the end holds the root).
+    pairs: Vec<Pair>,
+    /// Per split: 1 when its pair is emitted.
+    live: Vec<AtomicU8>,
+    /// Per split: its pair's position among the live pairs.
+    rank: Vec<u32>,
+}
+
+/// Set in a split's packed range when the node is its parent's left child.
+const LEFT_CHILD: u64 = 1 << 63;
+
+/// The `(lo, hi)` of a packed split range.
+#[inline(always)]
+fn unpack_range(range: u64) -> (usize, usize) {
+    (
+        range as u32 as usize,
+        ((range & !LEFT_CHILD) >> 32) as usize,
+    )
 }
 
 /// Grows `v` to at least `n` entries; existing entries keep their (stale) values.
@@ -69,362 +245,442 @@ fn ensure_len<T: Default>(v: &mut Vec<T>, n: usize) {
     }
 }
 
-/// Builds the LBVH over the primitives `ids` (valid boxes only; options clamped) into `out`,
-/// reusing `scratch` and `out`'s memory. `ids` is consumed: it comes back holding the previous
-/// primitive order's buffer. Returns the phase timings.
+/// Milliseconds since `t`.
+fn ms(t: std::time::Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Builds the LBVH over the primitives with valid boxes into `out`, reusing `scratch` and
+/// `out`'s memory. `ids` lists those primitives ascending, or is `None` when every box is valid
+/// (then no id list is made at all); `centre_sums` bounds `min + max` of their boxes (twice
+/// the centres: it saves halving every centre). `options` are clamped; there are between 1 and
+/// [`MAX_PRIMS`] primitives. Returns the phase timings.
 pub(crate) fn build_into(
     boxes: &[Aabb],
+    ids: Option<&[u32]>,
+    centre_sums: &Aabb,
     options: &BuildOptions,
-    ids: &mut Vec<u32>,
     scratch: &mut LbvhScratch,
     out: &mut Bvh2,
 ) -> LbvhTimings {
-    use rayon::prelude::*;
-    let mut timings = LbvhTimings::default();
-    let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
+    match options.morton_bits {
+        MortonBits::Bits30 => {
+            let mut keys = std::mem::take(&mut scratch.keys30);
+            let mut tmp = std::mem::take(&mut scratch.keys30_tmp);
+            let t = build_with(
+                boxes,
+                ids,
+                centre_sums,
+                options,
+                &mut keys,
+                &mut tmp,
+                scratch,
+                out,
+            );
+            (scratch.keys30, scratch.keys30_tmp) = (keys, tmp);
+            t
+        }
+        MortonBits::Bits63 => {
+            let mut keys = std::mem::take(&mut scratch.keys63);
+            let mut tmp = std::mem::take(&mut scratch.keys63_tmp);
+            let t = build_with(
+                boxes,
+                ids,
+                centre_sums,
+                options,
+                &mut keys,
+                &mut tmp,
+                scratch,
+                out,
+            );
+            (scratch.keys63, scratch.keys63_tmp) = (keys, tmp);
+            t
+        }
+    }
+}
 
+#[allow(clippy::too_many_arguments)]
+fn build_with<K: LbvhKey>(
+    boxes: &[Aabb],
+    ids: Option<&[u32]>,
+    centre_sums: &Aabb,
+    options: &BuildOptions,
+    keys: &mut Vec<K>,
+    keys_tmp: &mut Vec<K>,
+    scratch: &mut LbvhScratch,
+    out: &mut Bvh2,
+) -> LbvhTimings {
+    let mut timings = LbvhTimings::default();
     let t = std::time::Instant::now();
-    let bits = options.morton_bits;
-    let bounds = centroid_bounds(boxes, ids);
-    morton_codes(boxes, ids, &bounds, bits, &mut scratch.keys);
+    morton_keys(boxes, ids, centre_sums, keys);
     timings.morton_ms = ms(t);
 
     let t = std::time::Instant::now();
-    radix_sort_pairs_with(
-        &mut scratch.keys,
-        ids,
-        bits.total_bits(),
-        &mut scratch.keys_tmp,
-        &mut scratch.ids_tmp,
-    );
+    let code_bits = K::BITS.total_bits();
+    radix_sort_keys(keys, keys_tmp, 32, 32 + code_bits);
     timings.sort_ms = ms(t);
 
-    let n = ids.len();
-    out.nodes.clear();
+    let n = keys.len();
+    debug_assert!((1..=MAX_PRIMS).contains(&n));
+    out.prim_indices.resize(n, 0);
     if n == 1 {
-        out.nodes.push(Bvh2Node::leaf(boxes[ids[0] as usize], 0, 1));
-        std::mem::swap(&mut out.prim_indices, ids);
+        out.nodes.clear();
+        let id = keys[0].id();
+        out.nodes.push(Bvh2Node::leaf(boxes[id as usize], 0, 1));
+        out.prim_indices[0] = id;
         return timings;
     }
 
     let t = std::time::Instant::now();
-    ensure_len(&mut scratch.parents, 2 * n - 1);
-    let tree = RadixTree::build(&scratch.keys, &mut scratch.radix_nodes, &scratch.parents);
+    ensure_len(&mut scratch.splits, n - 1);
+    let splits = &scratch.splits[..n - 1];
+    build_radix_tree(keys, splits);
     timings.tree_ms = ms(t);
 
     let t = std::time::Instant::now();
-    // Gather the boxes into curve order once: the bottom-up pass and the emission then read
-    // them in near-sequential order instead of chasing `boxes[ids[k]]` across memory.
-    ids.par_iter()
-        .with_min_len(1 << 12)
-        .map(|&i| boxes[i as usize])
-        .collect_into_vec(&mut scratch.sorted_boxes);
-    let boxes = &scratch.sorted_boxes[..];
-    ensure_len(&mut scratch.states, n - 1);
-    ensure_len(&mut scratch.visits, n - 1);
-    scratch.visits[..n - 1]
-        .par_iter()
-        .with_min_len(1 << 14)
-        .for_each(|v| v.store(0, Ordering::Relaxed));
-    let info = SubtreeInfo {
-        states: &scratch.states[..n - 1],
-        visits: &scratch.visits[..n - 1],
+    ensure_len(&mut scratch.flags, n - 1);
+    ensure_len(&mut scratch.pairs, n);
+    ensure_len(&mut scratch.live, n - 1);
+    scratch.epoch = scratch.epoch.wrapping_add(1);
+    if scratch.epoch == 0 {
+        // Once in 2^32 builds: stale flags could now equal the epoch.
+        scratch
+            .flags
+            .par_iter()
+            .for_each(|f| f.store(0, Ordering::Relaxed));
+        scratch.epoch = 1;
+    }
+    let up = BottomUp {
+        keys,
+        boxes,
+        splits,
+        flags: &scratch.flags[..n - 1],
+        pairs: &scratch.pairs[..n],
+        live: &scratch.live[..n - 1],
+        epoch: scratch.epoch,
+        max_leaf: options.max_leaf_size,
+        c_trav: options.sah.traversal,
+        c_isect: options.sah.intersection,
     };
-    info.compute(&tree, boxes, options);
+    out.prim_indices
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(c, ids)| up.chunk(c * CHUNK, ids));
     timings.bounds_ms = ms(t);
 
     let t = std::time::Instant::now();
-    emit(&tree, &info, boxes, &mut out.nodes);
-    std::mem::swap(&mut out.prim_indices, ids);
+    ensure_len(&mut scratch.rank, n - 1);
+    emit(
+        &scratch.pairs[..n],
+        &scratch.live[..n - 1],
+        &mut scratch.rank[..n - 1],
+        &mut out.nodes,
+    );
     timings.collapse_ms = ms(t);
     timings
 }
 
-/// One internal node of the radix tree.
-#[derive(Clone, Copy, Debug)]
-struct RadixNode {
-    /// Children (with [`LEAF_BIT`] for leaves).
-    children: [u32; 2],
-    /// First and last sorted position covered.
-    range: [u32; 2],
-}
-
-/// The binary radix tree over `n` sorted keys: `n − 1` internal nodes, root at 0.
-struct RadixTree<'a> {
-    nodes: &'a [RadixNode],
-    /// Parent of each internal node `i` at `i`, of each leaf `k` at `n − 1 + k` (the root's
-    /// entry is unused).
-    parents: &'a [AtomicU32],
-}
-
-impl<'a> RadixTree<'a> {
-    /// Builds the tree for `keys` into the reused buffers (`parents` holds at least `2n − 1`).
-    fn build(keys: &[u64], nodes: &'a mut Vec<RadixNode>, parents: &'a [AtomicU32]) -> Self {
-        use rayon::prelude::*;
-        let n = keys.len();
-        (0..n - 1)
-            .into_par_iter()
-            .with_min_len(1 << 10)
-            .map(|i| {
-                let node = Self::node(keys, i);
-                for c in node.children {
-                    let slot = if c & LEAF_BIT != 0 {
-                        n - 1 + (c & !LEAF_BIT) as usize
-                    } else {
-                        c as usize
-                    };
-                    // Every node has exactly one parent, so each slot is stored once.
-                    parents[slot].store(i as u32, Ordering::Relaxed);
-                }
-                node
-            })
-            .collect_into_vec(nodes);
-        Self { nodes, parents }
-    }
-
-    fn leaf_parent(&self, leaf: usize) -> usize {
-        self.parents[self.nodes.len() + leaf].load(Ordering::Relaxed) as usize
-    }
-
-    fn internal_parent(&self, node: usize) -> usize {
-        self.parents[node].load(Ordering::Relaxed) as usize
-    }
-
-    /// Karras's per-node step: the children and key range of internal node `i`.
-    #[inline]
-    fn node(keys: &[u64], i: usize) -> RadixNode {
-        let ii = i as i64;
-        let ki = keys[i];
-        let delta = |j: i64| -> i32 {
-            // A negative `j` wraps to a huge index: `get` answers both bounds at once.
-            match keys.get(j as usize) {
-                None => -1,
-                Some(&kj) if kj != ki => (ki ^ kj).leading_zeros() as i32,
-                Some(_) => 64 + ((i as u32) ^ (j as u32)).leading_zeros() as i32,
-            }
-        };
-        // Direction of the range, and the prefix length that the sibling side has.
-        let d: i64 = if delta(ii + 1) > delta(ii - 1) { 1 } else { -1 };
-        let delta_min = delta(ii - d);
-        // Exponential search for an upper bound on the range length, then binary search.
-        let mut l_max: i64 = 2;
-        while delta(ii + l_max * d) > delta_min {
-            l_max *= 2;
-        }
-        let mut l = 0;
-        let mut t = l_max / 2;
-        while t >= 1 {
-            if delta(ii + (l + t) * d) > delta_min {
-                l += t;
-            }
-            t /= 2;
-        }
-        let j = ii + l * d;
-        // Binary search for the split: the last position sharing more than the range's prefix.
-        // Steps are ⌈l/2⌉, ⌈l/4⌉, …, 1 (shifts, not divisions: this loop is the phase's core).
-        let delta_node = delta(j);
-        let mut s = 0;
-        let mut shift = 1;
-        loop {
-            let t = (l + (1 << shift) - 1) >> shift;
-            if delta(ii + (s + t) * d) > delta_node {
-                s += t;
-            }
-            if t <= 1 {
-                break;
-            }
-            shift += 1;
-        }
-        let gamma = ii + s * d + d.min(0);
-        let (lo, hi) = (ii.min(j), ii.max(j));
-        let left = if lo == gamma {
-            gamma as u32 | LEAF_BIT
-        } else {
-            gamma as u32
-        };
-        let right = if hi == gamma + 1 {
-            (gamma + 1) as u32 | LEAF_BIT
-        } else {
-            (gamma + 1) as u32
-        };
-        RadixNode {
-            children: [left, right],
-            range: [lo as u32, hi as u32],
-        }
+/// The keys of the primitives (`ids`, or all of `boxes`), in id order, into `keys`.
+fn morton_keys<K: LbvhKey>(
+    boxes: &[Aabb],
+    ids: Option<&[u32]>,
+    centre_sums: &Aabb,
+    keys: &mut Vec<K>,
+) {
+    let cells = (1u32 << K::BITS.bits_per_axis()) - 1;
+    let e = centre_sums.extent();
+    // Grid cells per unit of `min + max`; a flat axis (all centres in a plane) maps to cell 0
+    // rather than dividing by zero.
+    let scale = |x: f32| {
+        if x > 0.0 { cells as f32 / x } else { 0.0 }
+    };
+    let (o, s) = (
+        centre_sums.min,
+        Vec3::new(scale(e.x), scale(e.y), scale(e.z)),
+    );
+    let max = cells as f32;
+    // `clamp` also keeps rounding at the top edge inside the grid; the float-to-int cast
+    // saturates, so nothing here can go out of range.
+    let cell = |v: f32, o: f32, s: f32| ((v - o) * s).clamp(0.0, max) as u32;
+    let key = |b: &Aabb, id: u32| {
+        let c = b.min + b.max;
+        K::pack(
+            [
+                cell(c.x, o.x, s.x),
+                cell(c.y, o.y, s.y),
+                cell(c.z, o.z, s.z),
+            ],
+            id,
+        )
+    };
+    match ids {
+        None => boxes
+            .par_iter()
+            .enumerate()
+            .with_min_len(1 << 12)
+            .map(|(i, b)| key(b, i as u32))
+            .collect_into_vec(keys),
+        Some(ids) => ids
+            .par_iter()
+            .with_min_len(1 << 12)
+            .map(|&i| key(&boxes[i as usize], i))
+            .collect_into_vec(keys),
     }
 }
 
-/// What the bottom-up pass records for one internal node, in one 32-byte record so that the
-/// walk touches one cache line per node.
-#[derive(Default)]
-#[repr(C, align(32))]
-struct NodeState {
-    /// The box as six `f32` bit patterns (min xyz, max xyz).
-    bounds: [AtomicU32; 6],
-    /// SAH cost of the subtree (in un-normalised half-area units), as `f32` bits.
-    cost: AtomicU32,
-    /// Nodes this subtree takes in the flat layout; 1 when it collapses into a leaf.
-    size: AtomicU32,
-}
-
-/// Per internal node: box, SAH cost and emitted size, filled in by the bottom-up pass.
-struct SubtreeInfo<'a> {
-    states: &'a [NodeState],
-    /// Arrivals so far (0, 1, 2) of each node's children in the bottom-up walk; all 0 at start.
-    visits: &'a [AtomicU32],
-}
-
-impl SubtreeInfo<'_> {
-    /// `boxes` are in sorted order (`boxes[k]` is leaf `k`'s).
-    fn compute(&self, tree: &RadixTree<'_>, boxes: &[Aabb], options: &BuildOptions) {
-        use rayon::prelude::*;
-        let info = self;
-        let sah = options.sah;
-        let max_leaf = options.max_leaf_size;
-        (0..boxes.len())
-            .into_par_iter()
-            .with_min_len(1 << 10)
-            .for_each(|leaf| {
-                let mut node = tree.leaf_parent(leaf);
-                loop {
-                    // The first child to arrive stops; the second finds both children done.
-                    // AcqRel: the first child's results (written before its increment) are
-                    // visible to the second after its increment.
-                    if info.visits[node].fetch_add(1, Ordering::AcqRel) == 0 {
-                        return;
-                    }
-                    let RadixNode {
-                        children: [l, r],
-                        range: [lo, hi],
-                    } = tree.nodes[node];
-                    let (bl, cl, sl) = info.child(l, boxes, sah.intersection);
-                    let (br, cr, sr) = info.child(r, boxes, sah.intersection);
-                    let b = bl.union_finite(br);
-                    let area = b.half_area();
-                    let count = hi - lo + 1;
-                    let split_cost = sah.traversal * area + cl + cr;
-                    let leaf_cost = sah.intersection * area * count as f32;
-                    let (cost, size) = if count <= max_leaf && leaf_cost <= split_cost {
-                        (leaf_cost, 1)
-                    } else {
-                        (split_cost, 1 + sl + sr)
-                    };
-                    info.store(node, &b, cost, size);
-                    if node == 0 {
-                        return;
-                    }
-                    node = tree.internal_parent(node);
-                }
-            });
+/// Karras's per-node step for internal node `i` of the sorted, distinct `keys`: its range
+/// `[lo, hi]`, its split `γ` (children cover `[lo, γ]` and `[γ + 1, hi]`) and whether it is
+/// its parent's left child (the range extends to the left of `i`, `d = −1`).
+#[inline(always)]
+fn radix_node<K: LbvhKey>(keys: &[K], i: usize) -> (u32, u32, u32, bool) {
+    let ki = keys[i];
+    let ii = i as isize;
+    // The xor with key `j`; a negative `j` wraps to a huge index, so `get` answers both ends.
+    let x = |j: isize| keys.get(j as usize).map_or(K::OUTSIDE, |&kj| ki ^ kj);
+    let (x_next, x_prev) = (x(ii + 1), x(ii - 1));
+    // Distinct sorted keys never share as long a prefix with both neighbours, so plain xor
+    // order decides the direction.
+    let (d, x_min) = if x_next < x_prev {
+        (1, x_prev)
+    } else {
+        (-1, x_next)
+    };
+    // δ(i, j) > δ_min ⇔ x(j) < thr.
+    let thr = x_min.high_bit();
+    // Exponential search for an upper bound on the range length, then binary search.
+    let mut l_max: isize = 2;
+    while x(ii + l_max * d) < thr {
+        l_max *= 2;
     }
-
-    fn store(&self, node: usize, b: &Aabb, cost: f32, size: u32) {
-        let s = &self.states[node];
-        let vals = [b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z];
-        for (slot, v) in s.bounds.iter().zip(vals) {
-            slot.store(v.to_bits(), Ordering::Relaxed);
+    let mut l: isize = 0;
+    let mut t = l_max / 2;
+    while t >= 1 {
+        if x(ii + (l + t) * d) < thr {
+            l += t;
         }
-        s.cost.store(cost.to_bits(), Ordering::Relaxed);
-        s.size.store(size, Ordering::Relaxed);
+        t /= 2;
     }
-
-    fn bounds_of(&self, node: usize) -> Aabb {
-        let v = self.states[node]
-            .bounds
-            .each_ref()
-            .map(|a| f32::from_bits(a.load(Ordering::Relaxed)));
-        Aabb::new(Vec3::new(v[0], v[1], v[2]), Vec3::new(v[3], v[4], v[5]))
-    }
-
-    fn size_of(&self, child: u32) -> u32 {
-        if child & LEAF_BIT != 0 {
-            1
-        } else {
-            self.states[child as usize].size.load(Ordering::Relaxed)
+    let j = ii + l * d;
+    // Binary search for the split: the last position sharing more than the range's prefix.
+    // Steps are ⌈l/2⌉, ⌈l/4⌉, …, 1.
+    let thr_node = x(j).high_bit();
+    let mut s: isize = 0;
+    let mut t = l;
+    loop {
+        t = (t + 1) / 2;
+        if x(ii + (s + t) * d) < thr_node {
+            s += t;
+        }
+        if t <= 1 {
+            break;
         }
     }
-
-    /// Box, subtree cost and emitted size of a child reference.
-    #[inline]
-    fn child(&self, c: u32, boxes: &[Aabb], c_isect: f32) -> (Aabb, f32, u32) {
-        if c & LEAF_BIT != 0 {
-            let b = boxes[(c & !LEAF_BIT) as usize];
-            (b, c_isect * b.half_area(), 1)
-        } else {
-            let i = c as usize;
-            let s = &self.states[i];
-            (
-                self.bounds_of(i),
-                f32::from_bits(s.cost.load(Ordering::Relaxed)),
-                s.size.load(Ordering::Relaxed),
-            )
-        }
-    }
+    let gamma = ii + s * d + d.min(0);
+    (ii.min(j) as u32, ii.max(j) as u32, gamma as u32, d < 0)
 }
 
-/// Writes the collapsed tree into `nodes` in the flat layout: root at 0, each internal node's
-/// children in a pair, the left child's descendants right after the pair, then the right's.
-fn emit(tree: &RadixTree<'_>, info: &SubtreeInfo<'_>, boxes: &[Aabb], nodes: &mut Vec<Bvh2Node>) {
-    let total = info.size_of(0) as usize;
-    nodes.clear();
-    nodes.resize(total, Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
-    let ctx = Emit { tree, info, boxes };
-    nodes[0] = ctx.flat_node(0, 1);
-    if total > 1 {
-        ctx.descendants(0, &mut nodes[1..], 1);
-    }
+/// Builds the radix tree over `keys` (sorted, distinct, at least 2): every internal node's range
+/// is stored at its split.
+fn build_radix_tree<K: LbvhKey>(keys: &[K], splits: &[AtomicU64]) {
+    (0..keys.len() - 1)
+        .into_par_iter()
+        .with_min_len(1 << 12)
+        .for_each(|i| {
+            let (lo, hi, gamma, left) = radix_node(keys, i);
+            let packed = lo as u64 | (hi as u64) << 32 | if left { LEFT_CHILD } else { 0 };
+            // Splits are distinct (one per node), so every slot is stored exactly once.
+            splits[gamma as usize].store(packed, Ordering::Relaxed);
+        });
 }
 
-struct Emit<'a> {
-    tree: &'a RadixTree<'a>,
-    info: &'a SubtreeInfo<'a>,
-    /// Boxes in sorted order.
+/// The bottom-up pass's shared state (module documentation, step 4).
+struct BottomUp<'a, K> {
+    keys: &'a [K],
     boxes: &'a [Aabb],
+    splits: &'a [AtomicU64],
+    flags: &'a [AtomicU32],
+    pairs: &'a [Pair],
+    live: &'a [AtomicU8],
+    epoch: u32,
+    max_leaf: u32,
+    c_trav: f32,
+    c_isect: f32,
 }
 
-impl Emit<'_> {
-    /// The flat node for child reference `c`, whose children pair (if any) starts at `first`.
-    fn flat_node(&self, c: u32, first: u32) -> Bvh2Node {
-        if c & LEAF_BIT != 0 {
-            let pos = c & !LEAF_BIT;
-            return Bvh2Node::leaf(self.boxes[pos as usize], pos, 1);
-        }
-        let b = self.info.bounds_of(c as usize);
-        if self.info.size_of(c) == 1 {
-            let [lo, hi] = self.tree.nodes[c as usize].range;
-            Bvh2Node::leaf(b, lo, hi - lo + 1)
-        } else {
-            Bvh2Node::internal(b, first)
+impl<K: LbvhKey> BottomUp<'_, K> {
+    /// Walks up from the leaves `start .. start + ids.len()`, writing their primitive ids.
+    fn chunk(&self, start: usize, ids: &mut [u32]) {
+        let n = self.keys.len();
+        let end = start + ids.len();
+        let xor = |a: usize, b: usize| match self.keys.get(b) {
+            Some(&kb) => self.keys[a] ^ kb,
+            None => K::OUTSIDE,
+        };
+        for (k, id_out) in (start..end).zip(ids.iter_mut()) {
+            let id = self.keys[k].id();
+            *id_out = id;
+            let b = self.boxes[id as usize];
+            let mut cur = Sub {
+                bounds: b,
+                cost: self.c_isect * half_area(&b),
+                tag: 1,
+            };
+            // Leaf k is the left child of split k when it shares more with key k + 1 than
+            // with key k − 1 (Karras's direction test); the parent's split is the boundary
+            // with the longer prefix.
+            let prev = if k == 0 { K::OUTSIDE } else { xor(k, k - 1) };
+            let (mut p, mut right) = if xor(k, k + 1) < prev {
+                (k, false)
+            } else {
+                (k - 1, true)
+            };
+            loop {
+                let range = self.splits[p].load(Ordering::Relaxed);
+                let (lo, hi) = unpack_range(range);
+                let pair = &self.pairs[p];
+                let local = lo >= start && hi < end;
+                if local {
+                    // Leaves are walked in order: the left child always comes first here.
+                    if !right {
+                        pair.0[0].store_sub(&cur);
+                        break;
+                    }
+                } else {
+                    pair.0[right as usize].store_sub(&cur);
+                    // AcqRel: the first child's slot (stored before its swap) is visible to
+                    // the second after its swap.
+                    if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
+                        break;
+                    }
+                }
+                let sib = pair.0[!right as usize].load_sub();
+                let (l, r) = if right { (sib, cur) } else { (cur, sib) };
+                cur = self.join(p, lo, hi, &l, &r);
+                if lo == 0 && hi == n - 1 {
+                    // The root: its record goes in the extra pair at the end.
+                    self.pairs[n - 1].0[0].store_sub(&cur);
+                    break;
+                }
+                (p, right) = if range & LEFT_CHILD != 0 {
+                    (hi, false)
+                } else {
+                    (lo - 1, true)
+                };
+            }
         }
     }
 
-    /// Fills `region` (starting at flat index `base`) with internal node `node`'s descendants.
-    fn descendants(&self, node: u32, region: &mut [Bvh2Node], base: u32) {
-        let [l, r] = self.tree.nodes[node as usize].children;
-        let parallel = region.len() >= PARALLEL_EMIT;
-        let (size_l, size_r) = (self.info.size_of(l), self.info.size_of(r));
-        let (pair, rest) = region.split_at_mut(2);
-        let (region_l, region_r) = rest.split_at_mut(size_l as usize - 1);
-        let (base_l, base_r) = (base + 2, base + 2 + size_l - 1);
-        pair[0] = self.flat_node(l, base_l);
-        pair[1] = self.flat_node(r, base_r);
-        let go_l = |reg: &mut [Bvh2Node]| {
-            if size_l > 1 {
-                self.descendants(l, reg, base_l)
+    /// The node split at `p` over `[lo, hi]` from its finished children: box, cost, collapse
+    /// decision, and (unless it collapses) its children pair in output form.
+    #[inline(always)]
+    fn join(&self, p: usize, lo: usize, hi: usize, l: &Sub, r: &Sub) -> Sub {
+        let bounds = l.bounds.union_finite(r.bounds);
+        let area = half_area(&bounds);
+        let count = (hi - lo + 1) as u32;
+        let split_cost = self.c_trav * area + l.cost + r.cost;
+        let leaf_cost = self.c_isect * area * count as f32;
+        if count <= self.max_leaf && leaf_cost <= split_cost {
+            // The whole subtree becomes one leaf: none of the pairs below it (splits lo..hi)
+            // is emitted, whatever its own node decided. They were all decided before this
+            // (the walk goes up), so nothing overwrites this later.
+            for s in &self.live[lo..hi] {
+                s.store(0, Ordering::Relaxed);
             }
-        };
-        let go_r = |reg: &mut [Bvh2Node]| {
-            if size_r > 1 {
-                self.descendants(r, reg, base_r)
+            Sub {
+                bounds,
+                cost: leaf_cost,
+                tag: count,
             }
-        };
-        if parallel {
-            rayon::join(|| go_l(region_l), || go_r(region_r));
         } else {
-            go_l(region_l);
-            go_r(region_r);
+            let pair = &self.pairs[p];
+            pair.0[0].store_node(l, lo as u32);
+            pair.0[1].store_node(r, p as u32 + 1);
+            self.live[p].store(1, Ordering::Relaxed);
+            Sub {
+                bounds,
+                cost: split_cost,
+                tag: INTERNAL | p as u32,
+            }
         }
     }
+}
+
+/// Half the surface area of a valid box (the builders' boxes are).
+#[inline(always)]
+fn half_area(b: &Aabb) -> f32 {
+    let e = b.extent();
+    e.x * e.y + e.y * e.z + e.z * e.x
+}
+
+/// Writes the live pairs, in split order, after the root into `nodes`, turning child splits
+/// into node indices. `pairs[n − 1]` holds the root's record.
+fn emit(pairs: &[Pair], live: &[AtomicU8], rank: &mut [u32], nodes: &mut Vec<Bvh2Node>) {
+    let m = live.len();
+    let counts: Vec<u32> = live
+        .par_chunks(EMIT_BLOCK)
+        .map(|c| c.iter().map(|s| s.load(Ordering::Relaxed) as u32).sum())
+        .collect();
+    let mut offsets = Vec::with_capacity(counts.len());
+    let mut total = 0u32;
+    for &c in &counts {
+        offsets.push(total);
+        total += c;
+    }
+    rank.par_chunks_mut(EMIT_BLOCK)
+        .zip(live.par_chunks(EMIT_BLOCK))
+        .zip(offsets.par_iter())
+        .for_each(|((rank, live), &off)| {
+            let mut r = off;
+            for (rk, s) in rank.iter_mut().zip(live) {
+                *rk = r;
+                r += s.load(Ordering::Relaxed) as u32;
+            }
+        });
+
+    let len = 1 + 2 * total as usize;
+    // Every entry is overwritten below, so an old tree's nodes only need truncating.
+    if nodes.len() >= len {
+        nodes.truncate(len);
+    } else {
+        nodes.resize(len, Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
+    }
+    let rank = &*rank;
+    let node = |(b, first, count): (Aabb, u32, u32)| {
+        if count == 0 {
+            Bvh2Node::internal(b, 1 + 2 * rank[first as usize])
+        } else {
+            Bvh2Node::leaf(b, first, count)
+        }
+    };
+    let root = pairs[m].0[0].load_sub();
+    let (root_out, rest) = nodes.split_at_mut(1);
+    root_out[0] = if root.tag & INTERNAL != 0 {
+        node((root.bounds, root.tag & !INTERNAL, 0))
+    } else {
+        Bvh2Node::leaf(root.bounds, 0, root.tag)
+    };
+    // Each block's live pairs go to their own stretch of the output.
+    let mut regions = Vec::with_capacity(counts.len());
+    let mut rest = rest;
+    for &c in &counts {
+        let (a, b) = rest.split_at_mut(2 * c as usize);
+        regions.push(a);
+        rest = b;
+    }
+    regions
+        .into_par_iter()
+        .zip(live.par_chunks(EMIT_BLOCK))
+        .zip(pairs[..m].par_chunks(EMIT_BLOCK))
+        .for_each(|((out, live), pairs)| {
+            let mut out = out.chunks_exact_mut(2);
+            for (s, p) in live.iter().zip(pairs) {
+                if s.load(Ordering::Relaxed) != 0 {
+                    let o = out.next().expect("one output pair per live pair");
+                    o[0] = node(p.0[0].load());
+                    o[1] = node(p.0[1].load());
+                }
+            }
+        });
 }
 
 #[cfg(test)]
@@ -434,45 +690,71 @@ mod tests {
     use crate::build::{BuildOptions, Builder, MortonBits, build_bvh2};
     use crate::rays::Pcg32;
 
-    /// Checks the radix tree: every leaf reached once, ranges nest, children split the range.
-    fn check_tree(keys: &[u64]) {
+    /// The radix tree of `keys` (sorted, distinct) by definition: split each range where the
+    /// highest bit in which its first and last keys differ turns from 0 to 1. Returns
+    /// `(lo, hi, split)` per internal node, sorted by split.
+    fn reference_tree(keys: &[u64]) -> Vec<(u32, u32, u32)> {
+        let mut out = Vec::new();
+        let mut stack = vec![(0usize, keys.len() - 1)];
+        while let Some((lo, hi)) = stack.pop() {
+            if lo == hi {
+                continue;
+            }
+            let bit = (keys[lo] ^ keys[hi]).high_bit();
+            let split = (lo..hi).rev().find(|&i| keys[i] & bit == 0).unwrap();
+            out.push((lo as u32, hi as u32, split as u32));
+            stack.push((lo, split));
+            stack.push((split + 1, hi));
+        }
+        out.sort_by_key(|t| t.2);
+        out
+    }
+
+    /// Checks the radix tree of sorted `codes` (ids = positions appended as the tie-break):
+    /// every split stored once, equal to the reference tree, and each node's "left child"
+    /// flag and the leaves' direction test agreeing with the reference parent.
+    fn check_tree(codes: &[u64]) {
+        let keys: Vec<u64> = codes
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (c << 32) | i as u64)
+            .collect();
         let n = keys.len();
         if n < 2 {
             return;
         }
-        let mut nodes = Vec::new();
-        let parents: Vec<AtomicU32> = (0..2 * n - 1).map(|_| AtomicU32::new(0)).collect();
-        let t = RadixTree::build(keys, &mut nodes, &parents);
-        let mut seen = vec![0u32; n];
-        let mut stack = vec![0u32];
-        let mut internal_seen = vec![false; n - 1];
-        while let Some(i) = stack.pop() {
-            assert!(!std::mem::replace(&mut internal_seen[i as usize], true));
-            let [lo, hi] = t.nodes[i as usize].range;
-            let [l, r] = t.nodes[i as usize].children;
-            let range_of = |c: u32| {
-                if c & LEAF_BIT != 0 {
-                    [c & !LEAF_BIT; 2]
+        assert!(keys.windows(2).all(|w| w[0] < w[1]));
+        let splits: Vec<AtomicU64> = (0..n - 1).map(|_| AtomicU64::new(u64::MAX)).collect();
+        build_radix_tree(&keys, &splits);
+        let reference = reference_tree(&keys);
+        assert_eq!(reference.len(), n - 1);
+        let mut left_of = std::collections::HashMap::new();
+        for &(lo, hi, s) in &reference {
+            left_of.insert((lo, s), true);
+            left_of.insert((s + 1, hi), false);
+        }
+        for (g, &(lo, hi, s)) in reference.iter().enumerate() {
+            assert_eq!(g as u32, s, "one node per split");
+            let v = splits[g].load(Ordering::Relaxed);
+            assert_ne!(v, u64::MAX, "split {g} stored");
+            assert_eq!(
+                unpack_range(v),
+                (lo as usize, hi as usize),
+                "range at split {g}"
+            );
+            if (lo, hi) != (0, n as u32 - 1) {
+                let is_left = left_of[&(lo, hi)];
+                assert_eq!(v & LEFT_CHILD != 0, is_left, "side of split {g}");
+                // Apetrei's parent step agrees.
+                let xor = |a: usize, b: usize| keys.get(b).map_or(u64::MAX, |&kb| keys[a] ^ kb);
+                let prev = if lo == 0 {
+                    u64::MAX
                 } else {
-                    t.nodes[c as usize].range
-                }
-            };
-            let (rl, rr) = (range_of(l), range_of(r));
-            assert_eq!(rl[0], lo, "left child starts the range");
-            assert_eq!(rr[1], hi, "right child ends the range");
-            assert_eq!(rl[1] + 1, rr[0], "children are adjacent");
-            for c in [l, r] {
-                if c & LEAF_BIT != 0 {
-                    seen[(c & !LEAF_BIT) as usize] += 1;
-                    assert_eq!(t.leaf_parent((c & !LEAF_BIT) as usize), i as usize);
-                } else {
-                    assert_eq!(t.internal_parent(c as usize), i as usize);
-                    stack.push(c);
-                }
+                    xor(lo as usize, lo as usize - 1)
+                };
+                assert_eq!(xor(hi as usize, hi as usize + 1) < prev, is_left);
             }
         }
-        assert!(seen.iter().all(|&s| s == 1), "every leaf exactly once");
-        assert!(internal_seen.iter().all(|&s| s));
     }
 
     #[test]
@@ -483,8 +765,11 @@ mod tests {
         check_tree(&random);
         check_tree(&[7; 1000]); // all equal
         check_tree(&[1, 1, 1, 2, 2, 2, 2]); // two distinct keys
+        check_tree(&[0, (1 << 30) - 1]); // two distinct keys, far apart
         check_tree(&[3, 9]);
+        check_tree(&[3, 3]);
         check_tree(&[0, 1, 2]);
+        check_tree(&[5, 5, 5]);
         check_tree(&[5]);
         check_tree(&[]);
         let mut dup: Vec<u64> = (0..3000).map(|_| (rng.next_u32() % 5) as u64).collect();
@@ -495,8 +780,8 @@ mod tests {
     #[test]
     fn lbvh_trees_are_valid_for_small_and_odd_inputs() {
         for bits in [MortonBits::Bits30, MortonBits::Bits63] {
-            for leaf in [1, 4, 8] {
-                for n in [1, 2, 3, 4, 5, 17, 1000, 20_000] {
+            for leaf in [1, 2, 4, 8] {
+                for n in [0, 1, 2, 3, 4, 5, 17, 1000, 5000, 20_000] {
                     let boxes = random_boxes(n, n as u64);
                     let opts = BuildOptions {
                         builder: Builder::Lbvh,
@@ -506,13 +791,34 @@ mod tests {
                     };
                     let bvh = build_bvh2(&boxes, &opts);
                     bvh.validate(Some(&boxes)).unwrap();
+                    assert_eq!(bvh.prim_indices.len(), n);
                     assert!(bvh.nodes.iter().all(|n| n.count <= leaf));
+                    if leaf == 1 && n > 0 {
+                        assert_eq!(bvh.nodes.len(), 2 * n - 1, "no collapse with leaves of 1");
+                    }
                 }
             }
         }
         let same = vec![Aabb::from_point(Vec3::ONE); 500];
         let bvh = build_bvh2(&same, &BuildOptions::with_builder(Builder::Lbvh));
         bvh.validate(Some(&same)).unwrap();
+    }
+
+    #[test]
+    fn collapse_matches_the_sah_of_the_tree_it_emits() {
+        // The cost the bottom-up pass minimises is the emitted tree's SAH cost.
+        let boxes = random_boxes(30_000, 4);
+        let opts = BuildOptions::with_builder(Builder::Lbvh);
+        let bvh = build_bvh2(&boxes, &opts);
+        let no_collapse = build_bvh2(
+            &boxes,
+            &BuildOptions {
+                max_leaf_size: 1,
+                ..opts
+            },
+        );
+        assert!(bvh.sah_cost(opts.sah) < no_collapse.sah_cost(opts.sah));
+        assert!(bvh.nodes.len() < no_collapse.nodes.len());
     }
 
     #[test]

@@ -187,13 +187,46 @@ pub fn build_lbvh_timed(
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) -> LbvhTimings {
-    collect_valid_ids(boxes, &mut scratch.ids);
-    if scratch.ids.is_empty() {
-        *out = Bvh2::empty();
+    let options = BuildOptions {
+        builder: Builder::Lbvh,
+        ..options.clamped()
+    };
+    build_lbvh(boxes, &options, scratch, out)
+}
+
+/// The LBVH entry point: checks the boxes (and finds the centre bounds) in one pass, and only
+/// when some box is invalid makes the list of valid ones.
+fn build_lbvh(
+    boxes: &[Aabb],
+    options: &BuildOptions,
+    scratch: &mut BuildScratch,
+    out: &mut Bvh2,
+) -> LbvhTimings {
+    let t = std::time::Instant::now();
+    let (ids, sums) = match morton::centre_sum_bounds_if_all_valid(boxes) {
+        Some(sums) => (None, sums),
+        None => {
+            collect_valid_ids(boxes, &mut scratch.ids);
+            let sums = morton::centre_sum_bounds(boxes, &scratch.ids);
+            (Some(&scratch.ids[..]), sums)
+        }
+    };
+    let n = ids.map_or(boxes.len(), <[u32]>::len);
+    if n == 0 {
+        out.nodes.clear();
+        out.prim_indices.clear();
         return LbvhTimings::default();
     }
-    let options = options.clamped();
-    lbvh::build_into(boxes, &options, &mut scratch.ids, &mut scratch.lbvh, out)
+    if n > lbvh::MAX_PRIMS {
+        // Beyond what the LBVH's node tags can count (2^31 primitives): the binned builder.
+        collect_valid_ids(boxes, &mut scratch.ids);
+        binned::build_into(boxes, options, &mut scratch.ids, out);
+        return LbvhTimings::default();
+    }
+    let bounds_ms = t.elapsed().as_secs_f64() * 1e3;
+    let mut timings = lbvh::build_into(boxes, ids, &sums, options, &mut scratch.lbvh, out);
+    timings.morton_ms += bounds_ms;
+    timings
 }
 
 /// Builds a BVH2 over primitives given by their boxes (`boxes[i]` is primitive `i`).
@@ -210,18 +243,20 @@ pub fn build_bvh2_into(
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) {
+    let options = options.clamped();
+    if options.builder == Builder::Lbvh {
+        build_lbvh(boxes, &options, scratch, out);
+        return;
+    }
     collect_valid_ids(boxes, &mut scratch.ids);
     if scratch.ids.is_empty() {
         out.nodes.clear();
         out.prim_indices.clear();
         return;
     }
-    let options = options.clamped();
     match options.builder {
         Builder::Sah => *out = sah::build(&scratch.ids, boxes, &options),
-        Builder::Lbvh => {
-            lbvh::build_into(boxes, &options, &mut scratch.ids, &mut scratch.lbvh, out);
-        }
+        Builder::Lbvh => unreachable!("handled above"),
         Builder::Binned => binned::build_into(boxes, &options, &mut scratch.ids, out),
     }
 }

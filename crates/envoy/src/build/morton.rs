@@ -55,6 +55,13 @@ static SPREAD_10: [u32; 1024] = {
     t
 };
 
+/// [`spread_bits_10`] by table lookup (one L1-resident load instead of five shift-and-mask
+/// steps); bits of `v` above the low 10 are ignored.
+#[inline(always)]
+pub fn spread_bits_10_lookup(v: u32) -> u32 {
+    SPREAD_10[(v & 0x3ff) as usize]
+}
+
 /// Spreads the low 21 bits of `v` so that two zero bits separate each.
 #[inline]
 pub fn spread_bits_21(v: u64) -> u64 {
@@ -91,6 +98,35 @@ pub fn centroid_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
         .map(|c| {
             c.iter().fold(Aabb::EMPTY, |b, &i| {
                 b.grow_point(boxes[i as usize].center())
+            })
+        })
+        .reduce(|| Aabb::EMPTY, Aabb::union_finite)
+}
+
+/// Bounds of `min + max` (twice the centre) of every box, or `None` when some box is empty or
+/// not finite. One parallel pass: the LBVH's validity check and centroid bounds at once.
+pub fn centre_sum_bounds_if_all_valid(boxes: &[Aabb]) -> Option<Aabb> {
+    boxes
+        .par_chunks(1 << 14)
+        .map(|c| {
+            let mut b = Aabb::EMPTY;
+            let mut ok = true;
+            for x in c {
+                ok &= x.is_valid() && x.is_finite();
+                b = b.grow_point_finite(x.min + x.max);
+            }
+            ok.then_some(b)
+        })
+        .reduce(|| Some(Aabb::EMPTY), |a, b| Some(a?.union_finite(b?)))
+}
+
+/// Bounds of `min + max` (twice the centre) of the boxes named by `ids`, in parallel.
+pub fn centre_sum_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
+    ids.par_chunks(1 << 14)
+        .map(|c| {
+            c.iter().fold(Aabb::EMPTY, |b, &i| {
+                let x = &boxes[i as usize];
+                b.grow_point_finite(x.min + x.max)
             })
         })
         .reduce(|| Aabb::EMPTY, Aabb::union_finite)

@@ -1,22 +1,53 @@
-//! Parallel least-significant-digit radix sort of (key, value) pairs.
+//! Parallel least-significant-digit radix sort of integer keys (and of (key, value) pairs).
 //!
-//! Each pass sorts by one 8-bit digit: the input is cut into fixed-size chunks, every chunk
-//! counts its digits (in parallel), an exclusive prefix sum over (digit, chunk) gives each chunk
-//! its own output range per digit, and the chunks scatter their pairs there (in parallel, into
-//! disjoint ranges). The sort is stable, so the result does not depend on the number of
-//! threads. Passes whose digit is the same for every key are skipped.
+//! The LBVH sorts one integer per primitive, `code << 32 | id` (see [`super::lbvh`]): packing the
+//! id into the key's low bits moves 8 bytes per element and pass instead of 12 for separate key
+//! and value arrays, and the sorted keys are then also the distinct keys the radix tree needs.
 //!
-//! 8-bit digits (256 buckets) beat 10- and 11-bit ones here although they need one more pass
-//! for 30-bit keys: the scatter then writes to few enough streams to stay in L1. Against
-//! `rayon`'s `par_sort_unstable` on the same 10^6 (key, id) pairs (`--example sort_compare`):
-//! 20.0 vs 27.2 ms on one thread, 9.1 vs 12.9 ms on two.
+//! Each pass sorts by one digit of [`DIGIT_BITS`] bits: the input is cut into one part per thread,
+//! every part counts its digits, an exclusive prefix sum over (digit, part) gives each part its
+//! own output range per digit, and the parts scatter their keys there in parallel (disjoint
+//! ranges). The sort is stable, so its result does not depend on how the input was cut, and
+//! therefore not on the number of threads. One counting pass up front counts *every* digit at
+//! once: it finds the digits that are the same for all keys (their passes are skipped) and, with
+//! a single part (one thread), it is the only counting pass at all.
+//!
+//! Against `rayon`'s `par_sort_unstable` on the same 10^6 packed 30-bit keys
+//! (`--example sort_compare`), see that example's output; the numbers measured when this was
+//! written are in the LBVH's module documentation.
 
 use rayon::prelude::*;
 
-const DIGIT_BITS: u32 = 8;
+/// Bits per digit. 11-bit digits need three passes for 30-bit codes, as 10-bit ones do, but 10
+/// bits keep the scatter's 1024 write streams (64 KiB of open cache lines) closer to L1 than
+/// 2048 would; 8-bit digits need four passes, which cost more than the extra streams
+/// (measured: see the LBVH module documentation).
+pub const DIGIT_BITS: u32 = 10;
 const BUCKETS: usize = 1 << DIGIT_BITS;
-/// Pairs per chunk: each chunk's histogram (1 KiB) and its working set stay in L1/L2.
-const CHUNK: usize = 1 << 15;
+/// Fewest keys per part: below this, splitting the work costs more than it saves.
+const MIN_PART: usize = 1 << 15;
+/// Most digits a key can have (a 128-bit key with 10-bit digits).
+const MAX_DIGITS: usize = 128usize.div_ceil(DIGIT_BITS as usize);
+
+/// An unsigned integer key that [`radix_sort_keys`] can sort.
+pub trait RadixKey: Copy + Default + Send + Sync + Ord {
+    /// The digit of [`DIGIT_BITS`] bits starting at bit `shift`.
+    fn digit(self, shift: u32) -> usize;
+}
+
+impl RadixKey for u64 {
+    #[inline(always)]
+    fn digit(self, shift: u32) -> usize {
+        ((self >> shift) as usize) & (BUCKETS - 1)
+    }
+}
+
+impl RadixKey for u128 {
+    #[inline(always)]
+    fn digit(self, shift: u32) -> usize {
+        ((self >> shift) as usize) & (BUCKETS - 1)
+    }
+}
 
 /// A slice that several threads write to at provably disjoint positions.
 struct DisjointWriter<T> {
@@ -25,7 +56,7 @@ struct DisjointWriter<T> {
 }
 
 // SAFETY: the writer is only used to write `Copy` values at positions that the prefix sum gives
-// to exactly one chunk; no position is written twice or read while writes are in flight.
+// to exactly one part; no position is written twice or read while writes are in flight.
 unsafe impl<T: Send> Sync for DisjointWriter<T> {}
 
 impl<T: Copy> DisjointWriter<T> {
@@ -42,11 +73,107 @@ impl<T: Copy> DisjointWriter<T> {
     /// No other thread may write or read position `i` during this sort pass.
     #[inline(always)]
     unsafe fn write(&self, i: usize, v: T) {
+        // A wrong prefix sum would be a bug here, not bad user data; the check costs one
+        // well-predicted compare per key (measured: within noise).
         assert!(i < self.len, "radix scatter out of range");
         // SAFETY: `i` is in bounds (checked above) and, by the caller's contract, no other
         // access to position `i` happens concurrently.
         unsafe { self.ptr.add(i).write(v) }
     }
+}
+
+/// Counts of every digit (`[digit index][bucket]`) of `keys`, for the digits starting at
+/// `shifts`.
+fn count_all_digits<K: RadixKey>(keys: &[K], shifts: &[u32]) -> Vec<[u32; BUCKETS]> {
+    let mut h = vec![[0u32; BUCKETS]; shifts.len()];
+    for &k in keys {
+        for (h, &s) in h.iter_mut().zip(shifts) {
+            h[k.digit(s)] += 1;
+        }
+    }
+    h
+}
+
+/// Sorts `keys` ascending by their bits `lo_bit .. hi_bit` (other bits are ignored and keys
+/// equal there keep their order: the sort is stable), using `tmp` as the second buffer (its
+/// memory is reused across calls; its contents do not matter). Runs on the current rayon pool.
+pub fn radix_sort_keys<K: RadixKey>(keys: &mut Vec<K>, tmp: &mut Vec<K>, lo_bit: u32, hi_bit: u32) {
+    let n = keys.len();
+    if n < 2 || hi_bit <= lo_bit {
+        return;
+    }
+    let shifts: Vec<u32> = (lo_bit..hi_bit).step_by(DIGIT_BITS as usize).collect();
+    debug_assert!(shifts.len() <= MAX_DIGITS);
+    let parts = rayon::current_num_threads().min(n / MIN_PART).max(1);
+    let part_len = n.div_ceil(parts);
+
+    // Every digit of every part in one read of the keys.
+    let first: Vec<Vec<[u32; BUCKETS]>> = keys
+        .par_chunks(part_len)
+        .map(|c| count_all_digits(c, &shifts))
+        .collect();
+    // A digit that one bucket holds entirely does not reorder anything: skip its pass.
+    let varies: Vec<bool> = (0..shifts.len())
+        .map(|d| {
+            (0..BUCKETS)
+                .map(|b| first.iter().map(|h| h[d][b] as usize).sum::<usize>())
+                .all(|t| t < n)
+        })
+        .collect();
+
+    // Every slot is written by the pass before it is read, so the contents do not matter.
+    tmp.resize(n, K::default());
+    let mut counted_order = true; // `first` counts the current order
+    for (d, &shift) in shifts.iter().enumerate() {
+        if !varies[d] {
+            continue;
+        }
+        let hist: Vec<[u32; BUCKETS]> = if counted_order || parts == 1 {
+            // With one part, counts never change from pass to pass.
+            first.iter().map(|h| h[d]).collect()
+        } else {
+            keys.par_chunks(part_len)
+                .map(|c| count_all_digits(c, &[shift])[0])
+                .collect()
+        };
+        scatter(keys, tmp, &hist, part_len, shift);
+        std::mem::swap(keys, tmp);
+        counted_order = false;
+    }
+}
+
+/// One pass on the digit at `shift`, from `keys` into `out`, each part of `part_len` keys
+/// scattering by its own counts `hist[part]`.
+fn scatter<K: RadixKey>(
+    keys: &[K],
+    out: &mut [K],
+    hist: &[[u32; BUCKETS]],
+    part_len: usize,
+    shift: u32,
+) {
+    // offsets[p][d]: where part p writes its first key with digit d.
+    let mut offsets = vec![[0usize; BUCKETS]; hist.len()];
+    let mut start = 0;
+    for d in 0..BUCKETS {
+        for (p, h) in hist.iter().enumerate() {
+            offsets[p][d] = start;
+            start += h[d] as usize;
+        }
+    }
+    let writer = DisjointWriter::new(out);
+    keys.par_chunks(part_len)
+        .zip(offsets.into_par_iter())
+        .for_each(|(ks, mut next)| {
+            for &k in ks {
+                let d = k.digit(shift);
+                let at = next[d];
+                next[d] += 1;
+                // SAFETY: `at` lies in the range the prefix sum gave to this part's keys with
+                // digit `d`; ranges of different (part, digit) are disjoint and each is filled
+                // once.
+                unsafe { writer.write(at, k) };
+            }
+        });
 }
 
 /// Sorts `keys` ascending, permuting `values` alongside, looking at the low `key_bits` bits of
@@ -55,8 +182,11 @@ pub fn radix_sort_pairs(keys: &mut Vec<u64>, values: &mut Vec<u32>, key_bits: u3
     radix_sort_pairs_with(keys, values, key_bits, &mut Vec::new(), &mut Vec::new());
 }
 
-/// As [`radix_sort_pairs`], with the two working buffers supplied by the caller so that repeated
-/// sorts reuse their memory (fresh pages cost more than the sort itself on some machines).
+/// As [`radix_sort_pairs`], with working buffers supplied by the caller so that repeated sorts
+/// reuse their memory (fresh pages cost more than the sort itself on some machines).
+///
+/// The pairs are packed into one 128-bit key per element (`key << 32 | value`) and sorted by
+/// [`radix_sort_keys`]; `values_tmp` is not needed any more and is left alone.
 pub fn radix_sort_pairs_with(
     keys: &mut Vec<u64>,
     values: &mut Vec<u32>,
@@ -64,81 +194,22 @@ pub fn radix_sort_pairs_with(
     keys_tmp: &mut Vec<u64>,
     values_tmp: &mut Vec<u32>,
 ) {
+    let _ = (keys_tmp, values_tmp);
     assert_eq!(keys.len(), values.len());
-    let n = keys.len();
-    if n < 2 {
-        return;
-    }
-    // Every slot is written by the pass before it is read, so the contents do not matter.
-    keys_tmp.resize(n, 0);
-    values_tmp.resize(n, 0);
-    let mut shift = 0;
-    while shift < key_bits {
-        if sort_pass(keys, values, keys_tmp, values_tmp, shift) {
-            std::mem::swap(keys, keys_tmp);
-            std::mem::swap(values, values_tmp);
-        }
-        shift += DIGIT_BITS;
-    }
-}
-
-/// One pass on the digit at `shift`, from `(keys, values)` into `(keys_out, values_out)`.
-/// Returns false (and writes nothing) when every key has the same digit there.
-fn sort_pass(
-    keys: &[u64],
-    values: &[u32],
-    keys_out: &mut [u64],
-    values_out: &mut [u32],
-    shift: u32,
-) -> bool {
-    let digit = |k: u64| ((k >> shift) as usize) & (BUCKETS - 1);
-    let histograms: Vec<Vec<u32>> = keys
-        .par_chunks(CHUNK)
-        .map(|chunk| {
-            let mut h = vec![0u32; BUCKETS];
-            for &k in chunk {
-                h[digit(k)] += 1;
-            }
-            h
-        })
+    let key_bits = key_bits.min(64);
+    let mut packed: Vec<u128> = keys
+        .par_iter()
+        .zip(values.par_iter())
+        .map(|(&k, &v)| ((k as u128) << 32) | v as u128)
         .collect();
-
-    let totals: Vec<usize> = (0..BUCKETS)
-        .map(|d| histograms.iter().map(|h| h[d] as usize).sum())
-        .collect();
-    if totals.contains(&keys.len()) {
-        return false;
-    }
-
-    // offsets[c][d]: where chunk c writes its first pair with digit d.
-    let mut offsets = vec![vec![0usize; BUCKETS]; histograms.len()];
-    let mut start = 0;
-    for d in 0..BUCKETS {
-        for (c, h) in histograms.iter().enumerate() {
-            offsets[c][d] = start;
-            start += h[d] as usize;
-        }
-    }
-
-    let key_writer = DisjointWriter::new(keys_out);
-    let value_writer = DisjointWriter::new(values_out);
-    keys.par_chunks(CHUNK)
-        .zip(values.par_chunks(CHUNK))
-        .zip(offsets.into_par_iter())
-        .for_each(|((ks, vs), mut next)| {
-            for (&k, &v) in ks.iter().zip(vs) {
-                let d = digit(k);
-                let at = next[d];
-                next[d] += 1;
-                // SAFETY: `at` lies in the range the prefix sum gave to this chunk's digit `d`
-                // pairs; ranges of different (chunk, digit) are disjoint and each is filled once.
-                unsafe {
-                    key_writer.write(at, k);
-                    value_writer.write(at, v);
-                }
-            }
+    radix_sort_keys(&mut packed, &mut Vec::new(), 32, 32 + key_bits);
+    keys.par_iter_mut()
+        .zip(values.par_iter_mut())
+        .zip(packed.par_iter())
+        .for_each(|((k, v), &p)| {
+            *k = (p >> 32) as u64;
+            *v = p as u32;
         });
-    true
 }
 
 #[cfg(test)]
@@ -156,6 +227,17 @@ mod tests {
         assert_eq!(got, expected);
     }
 
+    fn random_keys(rng: &mut Pcg32, n: usize, bits: u32) -> Vec<u64> {
+        let mask = if bits == 64 {
+            u64::MAX
+        } else {
+            (1u64 << bits) - 1
+        };
+        (0..n)
+            .map(|_| (((rng.next_u32() as u64) << 32) | rng.next_u32() as u64) & mask)
+            .collect()
+    }
+
     #[test]
     fn sorts_random_keys_stably() {
         let mut rng = Pcg32::new(5);
@@ -166,16 +248,33 @@ mod tests {
             (1000, 30),
             (200_000, 30),
             (100_000, 63),
+            (70_000, 64),
         ] {
-            let mask = if bits == 64 {
-                u64::MAX
-            } else {
-                (1u64 << bits) - 1
-            };
-            let keys = (0..n)
-                .map(|_| (((rng.next_u32() as u64) << 32) | rng.next_u32() as u64) & mask)
-                .collect();
+            let keys = random_keys(&mut rng, n, bits);
             check(keys, bits);
+        }
+    }
+
+    #[test]
+    fn sorts_packed_keys_by_their_high_bits() {
+        let mut rng = Pcg32::new(8);
+        for bits in [30, 63] {
+            let codes = random_keys(&mut rng, 150_000, bits);
+            let mut expected: Vec<u128> = codes
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| ((c as u128) << 32) | i as u128)
+                .collect();
+            let mut keys = expected.clone();
+            expected.sort();
+            radix_sort_keys(&mut keys, &mut Vec::new(), 32, 32 + bits);
+            assert_eq!(keys, expected);
+            if bits == 30 {
+                let mut k64: Vec<u64> = keys.iter().map(|&k| k as u64).collect();
+                k64.reverse();
+                radix_sort_keys(&mut k64, &mut Vec::new(), 0, 62);
+                assert!(k64.windows(2).all(|w| w[0] < w[1]));
+            }
         }
     }
 
@@ -192,16 +291,17 @@ mod tests {
     #[test]
     fn same_result_on_one_and_two_threads() {
         let mut rng = Pcg32::new(1);
-        let keys: Vec<u64> = (0..300_000).map(|_| (rng.next_u32() >> 2) as u64).collect();
+        let keys: Vec<u64> = (0..300_000)
+            .map(|i| ((rng.next_u32() >> 2) as u64) << 32 | i)
+            .collect();
         let run = |threads| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
             let mut k = keys.clone();
-            let mut v: Vec<u32> = (0..k.len() as u32).collect();
-            pool.install(|| radix_sort_pairs(&mut k, &mut v, 30));
-            (k, v)
+            pool.install(|| radix_sort_keys(&mut k, &mut Vec::new(), 32, 62));
+            k
         };
         assert_eq!(run(1), run(2));
     }

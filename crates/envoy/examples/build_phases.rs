@@ -1,38 +1,85 @@
-//! Times the LBVH phases on the 1M-triangle sphere: `cargo run --release -p envoy --example build_phases -- THREADS`.
+//! Times the LBVH phases on the 1M-triangle sphere, warm (reused memory), and prints medians:
+//! `cargo run --release -p envoy --example build_phases -- THREADS [REPS] [cold]`.
+//!
+//! "lbvh" is the tree build from triangle boxes (`build_lbvh_timed`: validity check, Morton
+//! keys, sort, radix tree, bottom-up pass, emission); "rebuild" is the whole
+//! `TriangleBvh::rebuild` from the mesh (triangle boxes and the leaf-ordered triangle copy
+//! included; with the binary layout, so that it does not include collapsing to a wide tree).
+//! With `cold`, every LBVH build also gets fresh buffers.
 use envoy::build::{BuildOptions, BuildScratch, Builder, build_lbvh_timed};
-use envoy::bvh::Bvh2;
+use envoy::bvh::{Bvh2, Layout};
 use envoy::{Aabb, TriangleBvh};
 use std::time::Instant;
 
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 fn main() {
-    let threads: usize = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
+    let mut args = std::env::args().skip(1);
+    let threads: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(1);
+    let reps: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(7);
+    let cold = args.next().is_some_and(|s| s == "cold");
     let mesh = envoy::procedural::sphere(501, 1000);
+    let n = mesh.triangle_count() as f64;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .unwrap();
-    let opts = BuildOptions::with_builder(Builder::Lbvh);
+    let opts = BuildOptions {
+        layout: Layout::Bvh2,
+        ..BuildOptions::with_builder(Builder::Lbvh)
+    };
     pool.install(|| {
+        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+            .map(|i| mesh.triangle_bounds(i))
+            .collect();
         let mut scratch = BuildScratch::default();
         let mut out = Bvh2::empty();
         let mut full = TriangleBvh::build(&mesh, &opts);
-        for _ in 0..5 {
-            let t = Instant::now();
-            let boxes: Vec<Aabb> = (0..mesh.triangle_count()).map(|i| mesh.triangle_bounds(i)).collect();
-            let boxes_ms = t.elapsed().as_secs_f64() * 1e3;
+        build_lbvh_timed(&boxes, &opts, &mut scratch, &mut out);
+        let mut cols: [Vec<f64>; 7] = Default::default();
+        for _ in 0..reps {
+            if cold {
+                scratch = BuildScratch::default();
+                out = Bvh2::empty();
+            }
             let t = Instant::now();
             let p = build_lbvh_timed(&boxes, &opts, &mut scratch, &mut out);
             let total = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             full.rebuild(&mesh);
             let full_ms = t.elapsed().as_secs_f64() * 1e3;
-            println!(
-                "boxes {boxes_ms:.1} | lbvh {total:.1} = morton {:.1} sort {:.1} tree {:.1} bounds {:.1} emit {:.1} | TriangleBvh::rebuild {full_ms:.1} ms ({} nodes)",
-                p.morton_ms, p.sort_ms, p.tree_ms, p.bounds_ms, p.collapse_ms, out.nodes.len().max(full.bvh().nodes.len())
-            );
+            let row = [
+                total,
+                p.morton_ms,
+                p.sort_ms,
+                p.tree_ms,
+                p.bounds_ms,
+                p.collapse_ms,
+                full_ms,
+            ];
+            for (c, v) in cols.iter_mut().zip(row) {
+                c.push(v);
+            }
         }
+        let m: Vec<f64> = cols.iter_mut().map(|c| median(c)).collect();
+        println!(
+            "{threads} thr{}: lbvh {:.1} ms ({:.1} Mprims/s) = morton {:.1} sort {:.1} tree {:.1} bounds {:.1} emit {:.1} | rebuild {:.1} ms ({:.1} Mprims/s) | {} nodes, SAH {:.3} [medians of {reps}]",
+            if cold { " cold" } else { "" },
+            m[0],
+            n / m[0] / 1e3,
+            m[1],
+            m[2],
+            m[3],
+            m[4],
+            m[5],
+            m[6],
+            n / m[6] / 1e3,
+            out.nodes.len(),
+            out.sah_cost(opts.sah),
+        );
+        assert_eq!(out.nodes, full.bvh().nodes);
     });
 }

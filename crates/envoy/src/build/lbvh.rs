@@ -15,9 +15,10 @@
 //!    `d = sign(δ(i, i+1) − δ(i, i−1))`; its far end is found by exponential then binary search
 //!    for the last `j` with `δ(i, j) > δ(i, i−d)`, and its split `γ` by binary search for where
 //!    the prefix `δ(i, j)` of the whole range ends. Comparisons of prefix lengths are done on
-//!    the xors themselves (`δ(i, j) > δ(i, k)` ⇔ `x_ij < highest_bit(x_ik)`), so the searches
-//!    never count leading zeros. Each node is stored *at its split* `γ` (splits are distinct,
-//!    one per node): that is where its children pair will live in the output.
+//!    the xors themselves (`δ(i, j) > δ(i, k)` ⇔ `x_ij < highest_bit(x_ik)`), so a search
+//!    step is one load, one xor and one compare. Each node is stored *at its split* `γ`
+//!    (splits are distinct, one per node): that is where its children pair will live in the
+//!    output.
 //! 4. **Bottom-up pass**: every leaf walks towards the root. At each internal node the first
 //!    arriving child leaves its box, SAH cost and shape in the node's child slot and stops; the
 //!    second finds both children done, computes the node's box and cost, decides whether the
@@ -434,49 +435,69 @@ fn morton_keys<K: LbvhKey>(
 #[inline(always)]
 fn radix_node<K: LbvhKey>(keys: &[K], i: usize) -> (u32, u32, u32, bool) {
     let ki = keys[i];
-    let ii = i as isize;
-    // The xor with key `j`; a negative `j` wraps to a huge index, so `get` answers both ends.
-    let x = |j: isize| keys.get(j as usize).map_or(K::OUTSIDE, |&kj| ki ^ kj);
-    let (x_next, x_prev) = (x(ii + 1), x(ii - 1));
+    // The xor with key `j`; `i − 1` wraps to a huge index for `i = 0`, so `get` answers both
+    // ends of the array.
+    let x = |j: usize| keys.get(j).map_or(K::OUTSIDE, |&kj| ki ^ kj);
+    let x_next = x(i + 1);
+    let x_prev = x(i.wrapping_sub(1));
     // Distinct sorted keys never share as long a prefix with both neighbours, so plain xor
-    // order decides the direction.
-    let (d, x_min) = if x_next < x_prev {
-        (1, x_prev)
+    // order decides the direction. Each direction gets its own copy of the searches (no
+    // multiplications by `d`: measured 20% faster for this phase).
+    if x_next < x_prev {
+        let (hi, gamma) = search::<K, true>(keys, i, x_prev);
+        (i as u32, hi as u32, gamma as u32, false)
     } else {
-        (-1, x_next)
+        let (lo, gamma) = search::<K, false>(keys, i, x_next);
+        (lo as u32, i as u32, gamma as u32, true)
+    }
+}
+
+/// The searches of [`radix_node`] for a range that extends to the right of `i` (`RIGHT`) or to
+/// the left, whose sibling side shares the xor `x_min` with `i`: the far end of the range and
+/// the split.
+#[inline(always)]
+fn search<K: LbvhKey, const RIGHT: bool>(keys: &[K], i: usize, x_min: K) -> (usize, usize) {
+    let ki = keys[i];
+    let at = |l: usize| {
+        if RIGHT {
+            i.wrapping_add(l)
+        } else {
+            i.wrapping_sub(l)
+        }
     };
+    let x = |l: usize| keys.get(at(l)).map_or(K::OUTSIDE, |&kj| ki ^ kj);
     // δ(i, j) > δ_min ⇔ x(j) < thr.
     let thr = x_min.high_bit();
     // Exponential search for an upper bound on the range length, then binary search.
-    let mut l_max: isize = 2;
-    while x(ii + l_max * d) < thr {
+    let mut l_max = 2;
+    while x(l_max) < thr {
         l_max *= 2;
     }
-    let mut l: isize = 0;
+    let mut l = 0;
     let mut t = l_max / 2;
     while t >= 1 {
-        if x(ii + (l + t) * d) < thr {
+        if x(l + t) < thr {
             l += t;
         }
         t /= 2;
     }
-    let j = ii + l * d;
     // Binary search for the split: the last position sharing more than the range's prefix.
     // Steps are ⌈l/2⌉, ⌈l/4⌉, …, 1.
-    let thr_node = x(j).high_bit();
-    let mut s: isize = 0;
+    let thr_node = x(l).high_bit();
+    let mut s = 0;
     let mut t = l;
     loop {
-        t = (t + 1) / 2;
-        if x(ii + (s + t) * d) < thr_node {
+        t = t.div_ceil(2);
+        if x(s + t) < thr_node {
             s += t;
         }
         if t <= 1 {
             break;
         }
     }
-    let gamma = ii + s * d + d.min(0);
-    (ii.min(j) as u32, ii.max(j) as u32, gamma as u32, d < 0)
+    // The left child ends at γ: `i + s` going right, `i − s − 1` going left.
+    let gamma = if RIGHT { i + s } else { i - s - 1 };
+    (at(l), gamma)
 }
 
 /// Builds the radix tree over `keys` (sorted, distinct, at least 2): every internal node's range
@@ -519,6 +540,9 @@ impl<K: LbvhKey> BottomUp<'_, K> {
         for (k, id_out) in (start..end).zip(ids.iter_mut()) {
             let id = self.keys[k].id();
             *id_out = id;
+            if let Some(next) = self.keys.get(k + PREFETCH) {
+                prefetch(&self.boxes[next.id() as usize]);
+            }
             let b = self.boxes[id as usize];
             let mut cur = Sub {
                 bounds: b,
@@ -538,20 +562,18 @@ impl<K: LbvhKey> BottomUp<'_, K> {
                 let range = self.splits[p].load(Ordering::Relaxed);
                 let (lo, hi) = unpack_range(range);
                 let pair = &self.pairs[p];
-                let local = lo >= start && hi < end;
-                if local {
-                    // Leaves are walked in order: the left child always comes first here.
+                pair.0[right as usize].store_sub(&cur);
+                if lo >= start && hi < end {
+                    // Leaves are walked in order: inside the chunk, the left child always
+                    // arrives first. (Keeping it on a local stack instead of in its slot was
+                    // measured slower: the slot's cache line is written for the pair anyway.)
                     if !right {
-                        pair.0[0].store_sub(&cur);
                         break;
                     }
-                } else {
-                    pair.0[right as usize].store_sub(&cur);
+                } else if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
                     // AcqRel: the first child's slot (stored before its swap) is visible to
                     // the second after its swap.
-                    if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
-                        break;
-                    }
+                    break;
                 }
                 let sib = pair.0[!right as usize].load_sub();
                 let (l, r) = if right { (sib, cur) } else { (cur, sib) };
@@ -603,6 +625,24 @@ impl<K: LbvhKey> BottomUp<'_, K> {
             }
         }
     }
+}
+
+/// How many leaves ahead the bottom-up pass prefetches primitive boxes (they are read in
+/// curve order, i.e. scattered over the input).
+const PREFETCH: usize = 16;
+
+/// Asks for the cache line holding `b`.
+#[inline(always)]
+fn prefetch<T>(b: &T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        // SAFETY: `prefetch` only hints the cache, never dereferences, and SSE (its target
+        // feature) is part of every x86_64 target.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>((b as *const T).cast()) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = b;
 }
 
 /// Half the surface area of a valid box (the builders' boxes are).

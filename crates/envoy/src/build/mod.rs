@@ -245,6 +245,7 @@ pub fn build_bvh2_into(
 ) {
     let options = options.clamped();
     if options.builder == Builder::Lbvh {
+        // The LBVH checks the boxes itself, in the same pass as its centre bounds.
         build_lbvh(boxes, &options, scratch, out);
         return;
     }
@@ -254,10 +255,10 @@ pub fn build_bvh2_into(
         out.prim_indices.clear();
         return;
     }
-    match options.builder {
-        Builder::Sah => *out = sah::build(&scratch.ids, boxes, &options),
-        Builder::Lbvh => unreachable!("handled above"),
-        Builder::Binned => binned::build_into(boxes, &options, &mut scratch.ids, out),
+    if options.builder == Builder::Sah {
+        *out = sah::build(&scratch.ids, boxes, &options);
+    } else {
+        binned::build_into(boxes, &options, &mut scratch.ids, out);
     }
 }
 

@@ -20,32 +20,30 @@ use rayon::prelude::*;
 
 /// Bits per digit. 11-bit digits need three passes for 30-bit codes, as 10-bit ones do, but 10
 /// bits keep the scatter's 1024 write streams (64 KiB of open cache lines) closer to L1 than
-/// 2048 would; 8-bit digits need four passes, which cost more than the extra streams
-/// (measured: see the LBVH module documentation).
+/// 2048 would; 8-bit digits need four passes, which cost more than the extra streams.
+/// Measured on the LBVH's 10^6 sphere keys, one thread, 2-core EPYC, medians of 11 interleaved:
+/// 8 bits 11.8 ms, 10 bits 9.4 ms, 11 bits 10.6 ms.
 pub const DIGIT_BITS: u32 = 10;
-const BUCKETS: usize = 1 << DIGIT_BITS;
 /// Fewest keys per part: below this, splitting the work costs more than it saves.
 const MIN_PART: usize = 1 << 15;
-/// Most digits a key can have (a 128-bit key with 10-bit digits).
-const MAX_DIGITS: usize = 128usize.div_ceil(DIGIT_BITS as usize);
 
 /// An unsigned integer key that [`radix_sort_keys`] can sort.
 pub trait RadixKey: Copy + Default + Send + Sync + Ord {
-    /// The digit of [`DIGIT_BITS`] bits starting at bit `shift`.
-    fn digit(self, shift: u32) -> usize;
+    /// The low bits of `self >> shift`, as many as `mask` has.
+    fn digit(self, shift: u32, mask: usize) -> usize;
 }
 
 impl RadixKey for u64 {
     #[inline(always)]
-    fn digit(self, shift: u32) -> usize {
-        ((self >> shift) as usize) & (BUCKETS - 1)
+    fn digit(self, shift: u32, mask: usize) -> usize {
+        ((self >> shift) as usize) & mask
     }
 }
 
 impl RadixKey for u128 {
     #[inline(always)]
-    fn digit(self, shift: u32) -> usize {
-        ((self >> shift) as usize) & (BUCKETS - 1)
+    fn digit(self, shift: u32, mask: usize) -> usize {
+        ((self >> shift) as usize) & mask
     }
 }
 
@@ -84,11 +82,11 @@ impl<T: Copy> DisjointWriter<T> {
 
 /// Counts of every digit (`[digit index][bucket]`) of `keys`, for the digits starting at
 /// `shifts`.
-fn count_all_digits<K: RadixKey>(keys: &[K], shifts: &[u32]) -> Vec<[u32; BUCKETS]> {
-    let mut h = vec![[0u32; BUCKETS]; shifts.len()];
+fn count_all_digits<K: RadixKey, const B: usize>(keys: &[K], shifts: &[u32]) -> Vec<[u32; B]> {
+    let mut h = vec![[0u32; B]; shifts.len()];
     for &k in keys {
         for (h, &s) in h.iter_mut().zip(shifts) {
-            h[k.digit(s)] += 1;
+            h[k.digit(s, B - 1)] += 1;
         }
     }
     h
@@ -98,24 +96,34 @@ fn count_all_digits<K: RadixKey>(keys: &[K], shifts: &[u32]) -> Vec<[u32; BUCKET
 /// equal there keep their order: the sort is stable), using `tmp` as the second buffer (its
 /// memory is reused across calls; its contents do not matter). Runs on the current rayon pool.
 pub fn radix_sort_keys<K: RadixKey>(keys: &mut Vec<K>, tmp: &mut Vec<K>, lo_bit: u32, hi_bit: u32) {
+    sort_with::<K, DIGIT_BITS, { 1 << DIGIT_BITS }>(keys, tmp, lo_bit, hi_bit);
+}
+
+/// [`radix_sort_keys`] with digits of `D` bits (`B` = 2^`D` buckets; both because a const
+/// generic cannot yet be computed from another).
+fn sort_with<K: RadixKey, const D: u32, const B: usize>(
+    keys: &mut Vec<K>,
+    tmp: &mut Vec<K>,
+    lo_bit: u32,
+    hi_bit: u32,
+) {
     let n = keys.len();
     if n < 2 || hi_bit <= lo_bit {
         return;
     }
-    let shifts: Vec<u32> = (lo_bit..hi_bit).step_by(DIGIT_BITS as usize).collect();
-    debug_assert!(shifts.len() <= MAX_DIGITS);
+    let shifts: Vec<u32> = (lo_bit..hi_bit).step_by(D as usize).collect();
     let parts = rayon::current_num_threads().min(n / MIN_PART).max(1);
     let part_len = n.div_ceil(parts);
 
     // Every digit of every part in one read of the keys.
-    let first: Vec<Vec<[u32; BUCKETS]>> = keys
+    let first: Vec<Vec<[u32; B]>> = keys
         .par_chunks(part_len)
-        .map(|c| count_all_digits(c, &shifts))
+        .map(|c| count_all_digits::<K, B>(c, &shifts))
         .collect();
     // A digit that one bucket holds entirely does not reorder anything: skip its pass.
     let varies: Vec<bool> = (0..shifts.len())
         .map(|d| {
-            (0..BUCKETS)
+            (0..B)
                 .map(|b| first.iter().map(|h| h[d][b] as usize).sum::<usize>())
                 .all(|t| t < n)
         })
@@ -128,12 +136,12 @@ pub fn radix_sort_keys<K: RadixKey>(keys: &mut Vec<K>, tmp: &mut Vec<K>, lo_bit:
         if !varies[d] {
             continue;
         }
-        let hist: Vec<[u32; BUCKETS]> = if counted_order || parts == 1 {
+        let hist: Vec<[u32; B]> = if counted_order || parts == 1 {
             // With one part, counts never change from pass to pass.
             first.iter().map(|h| h[d]).collect()
         } else {
             keys.par_chunks(part_len)
-                .map(|c| count_all_digits(c, &[shift])[0])
+                .map(|c| count_all_digits::<K, B>(c, &[shift])[0])
                 .collect()
         };
         scatter(keys, tmp, &hist, part_len, shift);
@@ -144,17 +152,17 @@ pub fn radix_sort_keys<K: RadixKey>(keys: &mut Vec<K>, tmp: &mut Vec<K>, lo_bit:
 
 /// One pass on the digit at `shift`, from `keys` into `out`, each part of `part_len` keys
 /// scattering by its own counts `hist[part]`.
-fn scatter<K: RadixKey>(
+fn scatter<K: RadixKey, const B: usize>(
     keys: &[K],
     out: &mut [K],
-    hist: &[[u32; BUCKETS]],
+    hist: &[[u32; B]],
     part_len: usize,
     shift: u32,
 ) {
     // offsets[p][d]: where part p writes its first key with digit d.
-    let mut offsets = vec![[0usize; BUCKETS]; hist.len()];
+    let mut offsets = vec![[0usize; B]; hist.len()];
     let mut start = 0;
-    for d in 0..BUCKETS {
+    for d in 0..B {
         for (p, h) in hist.iter().enumerate() {
             offsets[p][d] = start;
             start += h[d] as usize;
@@ -165,7 +173,7 @@ fn scatter<K: RadixKey>(
         .zip(offsets.into_par_iter())
         .for_each(|(ks, mut next)| {
             for &k in ks {
-                let d = k.digit(shift);
+                let d = k.digit(shift, B - 1);
                 let at = next[d];
                 next[d] += 1;
                 // SAFETY: `at` lies in the range the prefix sum gave to this part's keys with

@@ -84,13 +84,7 @@ impl TriangleBvh {
         (0..mesh.triangle_count())
             .into_par_iter()
             .with_min_len(1 << 12)
-            .map(|i| {
-                if mesh.is_hittable(i) {
-                    mesh.triangle_bounds(i)
-                } else {
-                    Aabb::EMPTY
-                }
-            })
+            .map(|i| mesh.hittable_bounds(i))
             .collect_into_vec(&mut boxes);
         build_bvh2_into(&boxes, &self.options, &mut self.scratch, &mut self.bvh);
         self.scratch.boxes = boxes;

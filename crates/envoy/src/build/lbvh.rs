@@ -469,6 +469,12 @@ fn search<K: LbvhKey, const RIGHT: bool>(keys: &[K], i: usize, x_min: K) -> (usi
     // δ(i, j) > δ_min ⇔ x(j) < thr.
     let thr = x_min.high_bit();
     // Exponential search for an upper bound on the range length, then binary search.
+    // The range always holds `i + d`; when it stops there (half of all nodes), the split is
+    // between the two and no search is needed (measured 5% off this phase).
+    if x(2) >= thr {
+        let gamma = if RIGHT { i } else { i - 1 };
+        return (at(1), gamma);
+    }
     let mut l_max = 2;
     while x(l_max) < thr {
         l_max *= 2;

@@ -25,11 +25,10 @@
 //!    subtree collapses into one leaf (at most `max_leaf_size` primitives and
 //!    `C_isect·N·A ≤ C_trav·A + cost(L) + cost(R)`), writes the finished children pair in its
 //!    output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
-//!    flag (no locks). Leaves are walked in chunks in ascending order, so a node whose range
-//!    lies inside one chunk is always reached first from its left child and then from its right
-//!    one by the same thread: only nodes spanning two chunks need the atomic flag. The
-//!    node-to-parent step uses the range alone (the parent's split is `hi` for a left child,
-//!    `lo − 1` for a right one), as in Apetrei, "Fast and Simple Agglomerative LBVH
+//!    flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
+//!    from both sides, whose arrival order is known, was measured and made no difference:
+//!    uncontended swaps are cheap here). The node-to-parent step uses the range alone (the
+//!    parent's split is `hi` for a left child, `lo − 1` for a right one), as in Apetrei, "Fast and Simple Agglomerative LBVH
 //!    Construction" (CGVC 2014), so no parent pointers are stored.
 //! 5. **Emission**: the children pair of the node split at `γ` is pair `γ` of an array of
 //!    `n − 1` pairs, i.e. the radix tree is already laid out like the flat [`Bvh2`]. Pairs
@@ -47,7 +46,7 @@ use envoy_math::{Aabb, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 
-/// Leaves per chunk of the bottom-up pass (see the module documentation, step 4).
+/// Leaves per task of the bottom-up pass (see the module documentation, step 4).
 const CHUNK: usize = 1 << 12;
 /// Splits per block of the emission's prefix sum and copy.
 const EMIT_BLOCK: usize = 1 << 14;
@@ -569,16 +568,9 @@ impl<K: LbvhKey> BottomUp<'_, K> {
                 let (lo, hi) = unpack_range(range);
                 let pair = &self.pairs[p];
                 pair.0[right as usize].store_sub(&cur);
-                if lo >= start && hi < end {
-                    // Leaves are walked in order: inside the chunk, the left child always
-                    // arrives first. (Keeping it on a local stack instead of in its slot was
-                    // measured slower: the slot's cache line is written for the pair anyway.)
-                    if !right {
-                        break;
-                    }
-                } else if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
-                    // AcqRel: the first child's slot (stored before its swap) is visible to
-                    // the second after its swap.
+                // AcqRel: the first child's slot (stored before its swap) is visible to the
+                // second after its swap.
+                if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
                     break;
                 }
                 let sib = pair.0[!right as usize].load_sub();

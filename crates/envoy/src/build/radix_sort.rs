@@ -1,20 +1,28 @@
-//! Parallel least-significant-digit radix sort of integer keys (and of (key, value) pairs).
+//! Parallel radix sort of integer keys (and of (key, value) pairs).
 //!
 //! The LBVH sorts one integer per primitive, `code << 32 | id` (see [`super::lbvh`]): packing the
 //! id into the key's low bits moves 8 bytes per element and pass instead of 12 for separate key
 //! and value arrays, and the sorted keys are then also the distinct keys the radix tree needs.
+//! The sort is stable, so its result does not depend on how the work was cut, and therefore not
+//! on the number of threads.
 //!
-//! Each pass sorts by one digit of [`DIGIT_BITS`] bits: the input is cut into one part per thread,
-//! every part counts its digits, an exclusive prefix sum over (digit, part) gives each part its
-//! own output range per digit, and the parts scatter their keys there in parallel (disjoint
-//! ranges). The sort is stable, so its result does not depend on how the input was cut, and
-//! therefore not on the number of threads. One counting pass up front counts *every* digit at
-//! once: it finds the digits that are the same for all keys (their passes are skipped) and, with
-//! a single part (one thread), it is the only counting pass at all.
+//! Digits have [`DIGIT_BITS`] bits. One counting pass up front counts *every* digit of every
+//! part of the input (one part per thread) at once; it finds the digits that are the same for
+//! all keys (their passes are skipped).
 //!
-//! Against `rayon`'s `par_sort_unstable` on the same 10^6 packed 30-bit keys
-//! (`--example sort_compare`), see that example's output; the numbers measured when this was
-//! written are in the LBVH's module documentation.
+//! - **MSD first** (the usual case): one parallel scatter by the most significant varying
+//!   digit — each part gets its own output range per bucket from an exclusive prefix sum over
+//!   (bucket, part) — leaves ~n/1024 keys per bucket; every bucket then sorts itself by the
+//!   remaining digits, least significant first, while it sits in L1/L2, and buckets run in
+//!   parallel. Only the first scatter goes through DRAM.
+//! - **LSD** when one bucket would hold more than a quarter of the keys (or there is only one
+//!   varying digit): one parallel scatter per digit over the whole array; the parts recount
+//!   their digits before each pass after the first (with one part, the first counts serve all).
+//!
+//! Measured on the 1M sphere's 30-bit keys (2-core EPYC, medians of 11, interleaved): LSD
+//! 9.1 / 8.1 ms on 1 / 2 threads, MSD first 8.2 / 4.6 ms. Against `rayon`'s
+//! `par_sort_unstable` on 10^6 packed random 30-bit keys, see `--example sort_compare` (numbers
+//! in the LBVH module documentation).
 
 use rayon::prelude::*;
 
@@ -31,6 +39,8 @@ const MIN_PART: usize = 1 << 15;
 pub trait RadixKey: Copy + Default + Send + Sync + Ord {
     /// The low bits of `self >> shift`, as many as `mask` has.
     fn digit(self, shift: u32, mask: usize) -> usize;
+    /// Bits `lo .. hi` of `self`, as a number.
+    fn bits(self, lo: u32, hi: u32) -> u128;
 }
 
 impl RadixKey for u64 {
@@ -38,12 +48,26 @@ impl RadixKey for u64 {
     fn digit(self, shift: u32, mask: usize) -> usize {
         ((self >> shift) as usize) & mask
     }
+    #[inline(always)]
+    fn bits(self, lo: u32, hi: u32) -> u128 {
+        (self as u128 >> lo) & ((1u128 << (hi - lo)) - 1)
+    }
 }
 
 impl RadixKey for u128 {
     #[inline(always)]
     fn digit(self, shift: u32, mask: usize) -> usize {
         ((self >> shift) as usize) & mask
+    }
+    #[inline(always)]
+    fn bits(self, lo: u32, hi: u32) -> u128 {
+        let w = hi - lo;
+        (self >> lo)
+            & if w >= 128 {
+                u128::MAX
+            } else {
+                (1u128 << w) - 1
+            }
     }
 }
 
@@ -131,6 +155,42 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
 
     // Every slot is written by the pass before it is read, so the contents do not matter.
     tmp.resize(n, K::default());
+
+    let Some(top) = (0..shifts.len()).rev().find(|&d| varies[d]) else {
+        return;
+    };
+    let lower: Vec<u32> = (0..top).filter(|&d| varies[d]).map(|d| shifts[d]).collect();
+    let totals: Vec<usize> = (0..B)
+        .map(|b| first.iter().map(|h| h[top][b] as usize).sum())
+        .collect();
+    if !lower.is_empty() && totals.iter().all(|&t| t <= n / 4) {
+        // Most significant digit first, then each bucket on its own (see the module docs).
+        let hist: Vec<[u32; B]> = first.iter().map(|h| h[top]).collect();
+        scatter(keys, tmp, &hist, part_len, shifts[top]);
+        let (mut ks, mut ts) = (Vec::new(), Vec::new());
+        let (mut krest, mut trest) = (&mut keys[..], &mut tmp[..]);
+        for &t in &totals {
+            if t == 0 {
+                continue;
+            }
+            let (a, b) = krest.split_at_mut(t);
+            ks.push(a);
+            krest = b;
+            let (a, b) = trest.split_at_mut(t);
+            ts.push(a);
+            trest = b;
+        }
+        let end_in_keys = lower.len() % 2 == 1;
+        ks.into_par_iter()
+            .zip(ts.into_par_iter())
+            .for_each(|(k, t)| local_lsd::<K, B>(t, k, &lower, end_in_keys, lo_bit, shifts[top]));
+        if !end_in_keys {
+            std::mem::swap(keys, tmp);
+        }
+        return;
+    }
+    // Plain LSD: one pass per digit over the whole array (a digit held by one bucket was
+    // skipped above; a bucket holding most keys would leave one thread with most work).
     let mut counted_order = true; // `first` counts the current order
     for (d, &shift) in shifts.iter().enumerate() {
         if !varies[d] {
@@ -147,6 +207,49 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
         scatter(keys, tmp, &hist, part_len, shift);
         std::mem::swap(keys, tmp);
         counted_order = false;
+    }
+}
+
+/// Sorts one bucket, `src`, by the digits at `shifts` (low first), ping-ponging with `dst`; the
+/// result ends in `dst` when `end_in_dst`, else in `src`. `lo .. hi` are the bits still to sort
+/// by (for the small-bucket shortcut).
+fn local_lsd<K: RadixKey, const B: usize>(
+    src: &mut [K],
+    dst: &mut [K],
+    shifts: &[u32],
+    end_in_dst: bool,
+    lo: u32,
+    hi: u32,
+) {
+    if src.len() <= 16 {
+        // Insertion sort (stable) by the bits still unsorted.
+        let out = if end_in_dst {
+            dst.copy_from_slice(src);
+            dst
+        } else {
+            src
+        };
+        out.sort_by_key(|k| k.bits(lo, hi));
+        return;
+    }
+    let (mut a, mut b) = (src, dst);
+    for &shift in shifts {
+        let mut count = [0u32; B];
+        for &k in a.iter() {
+            count[k.digit(shift, B - 1)] += 1;
+        }
+        let mut next = [0u32; B];
+        let mut sum = 0;
+        for (n, c) in next.iter_mut().zip(count) {
+            *n = sum;
+            sum += c;
+        }
+        for &k in a.iter() {
+            let d = k.digit(shift, B - 1);
+            b[next[d] as usize] = k;
+            next[d] += 1;
+        }
+        std::mem::swap(&mut a, &mut b);
     }
 }
 
@@ -284,6 +387,28 @@ mod tests {
                 assert!(k64.windows(2).all(|w| w[0] < w[1]));
             }
         }
+    }
+
+    #[test]
+    fn sorts_by_both_strategies_and_tiny_buckets() {
+        let mut rng = Pcg32::new(12);
+        // ~5 keys per top-digit bucket: the MSD path's small-bucket shortcut.
+        check(random_keys(&mut rng, 5000, 30), 30);
+        // Most keys in one top-digit bucket, low bits random: the LSD path.
+        let skewed = (0..50_000)
+            .map(|i| {
+                let low = (rng.next_u32() & 0xfffff) as u64;
+                if i % 3 == 0 { low | (5 << 20) } else { low }
+            })
+            .collect();
+        check(skewed, 30);
+        // One varying digit only.
+        check(
+            (0..40_000)
+                .map(|_| (rng.next_u32() & 0x3ff) as u64 * 3)
+                .collect(),
+            30,
+        );
     }
 
     #[test]

@@ -37,6 +37,21 @@
 //!    result is an in-order layout: each subtree's nodes are contiguous.
 //!
 //! Every phase is deterministic, so one thread and many give the same tree.
+//!
+//! ## Measured (1M-triangle sphere, 2-core EPYC, `--example build_phases`, medians)
+//!
+//! Per-phase times are printed by `build_phases`. What was tried and kept or dropped:
+//! - radix digits of 8 / 10 / 11 bits: 10 is fastest ([`super::radix_sort::DIGIT_BITS`]);
+//!   MSD-first sorting beats plain LSD, most on two threads (no recount passes);
+//! - the own sort against `rayon`'s `par_sort_unstable` on 10^6 packed keys
+//!   (`--example sort_compare`): 10.8 vs 24.9 ms on one thread, 4.9 vs 12.0 ms on two;
+//! - branch-free (conditional-move) Karras searches: 30% slower (they serialise on load
+//!   latency); one copy of the searches per direction instead of multiplying by `d`: 20%
+//!   faster; returning at once for two-leaf ranges: 5% faster;
+//! - keeping a chunk's pending left children on a local stack instead of in their pair slot:
+//!   slower (the slot's line is written for the pair anyway); skipping the atomic swap for
+//!   nodes inside one chunk: no difference; prefetching the next leaves' boxes: 3–6 ms faster;
+//!   plain (non-atomic) slot stores through raw pointers: no measurable gain, so none.
 
 use super::BuildOptions;
 use super::morton::{MortonBits, spread_bits_10_lookup, spread_bits_21};

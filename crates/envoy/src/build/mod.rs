@@ -191,19 +191,21 @@ pub fn build_lbvh_timed(
         builder: Builder::Lbvh,
         ..options.clamped()
     };
-    build_lbvh(boxes, &options, scratch, out)
+    build_lbvh(boxes, None, &options, scratch, out)
 }
 
-/// The LBVH entry point: checks the boxes (and finds the centre bounds) in one pass, and only
-/// when some box is invalid makes the list of valid ones.
+/// The LBVH entry point: checks the boxes (and finds the centre bounds) in one pass, unless
+/// `all_valid` already gives them, and only when some box is invalid makes the list of valid
+/// ones.
 fn build_lbvh(
     boxes: &[Aabb],
+    all_valid: Option<Aabb>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) -> LbvhTimings {
     let t = std::time::Instant::now();
-    let (ids, sums) = match morton::centre_sum_bounds_if_all_valid(boxes) {
+    let (ids, sums) = match all_valid.or_else(|| morton::centre_sum_bounds_if_all_valid(boxes)) {
         Some(sums) => (None, sums),
         None => {
             collect_valid_ids(boxes, &mut scratch.ids);
@@ -243,10 +245,49 @@ pub fn build_bvh2_into(
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) {
+    build_bvh2_into_checked(boxes, None, options, scratch, out);
+}
+
+/// Fills `boxes` with `f(0) .. f(n − 1)` in parallel and returns what [`build_bvh2_into_checked`]
+/// can use: the bounds of `min + max` of every box when all are valid and finite, else `None`.
+/// Computing them while the boxes are made saves the LBVH a pass over them.
+pub(crate) fn collect_boxes(
+    n: usize,
+    f: impl Fn(usize) -> Aabb + Sync,
+    boxes: &mut Vec<Aabb>,
+) -> Option<Aabb> {
+    const CHUNK: usize = 1 << 14;
+    // Every entry is overwritten below; resizing a reused buffer of the same length is free.
+    boxes.resize(n, Aabb::EMPTY);
+    boxes
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .map(|(c, chunk)| {
+            let mut sums = Aabb::EMPTY;
+            let mut ok = true;
+            for (i, b) in chunk.iter_mut().enumerate() {
+                *b = f(c * CHUNK + i);
+                ok &= b.is_valid() && b.is_finite();
+                sums = sums.grow_point_finite(b.min + b.max);
+            }
+            ok.then_some(sums)
+        })
+        .reduce(|| Some(Aabb::EMPTY), |a, b| Some(a?.union_finite(b?)))
+}
+
+/// As [`build_bvh2_into`]; `all_valid` is [`collect_boxes`]'s answer for `boxes` (or `None`
+/// when not known).
+pub(crate) fn build_bvh2_into_checked(
+    boxes: &[Aabb],
+    all_valid: Option<Aabb>,
+    options: &BuildOptions,
+    scratch: &mut BuildScratch,
+    out: &mut Bvh2,
+) {
     let options = options.clamped();
     if options.builder == Builder::Lbvh {
         // The LBVH checks the boxes itself, in the same pass as its centre bounds.
-        build_lbvh(boxes, &options, scratch, out);
+        build_lbvh(boxes, all_valid, &options, scratch, out);
         return;
     }
     collect_valid_ids(boxes, &mut scratch.ids);

@@ -2,7 +2,7 @@
 
 mod wide;
 
-use crate::build::{BuildOptions, BuildScratch, build_bvh2_into};
+use crate::build::{BuildOptions, BuildScratch, build_bvh2_into_checked, collect_boxes};
 use crate::bvh::{Bvh2, BvhStats, CollapseOptions, Layout, WideBvhStats};
 use crate::intersect::WatertightRay;
 use crate::traverse::{Counters, LeafQuery, RayStats, traverse_bvh2};
@@ -81,12 +81,19 @@ impl TriangleBvh {
     /// the same options, reusing all memory from the previous build.
     pub fn rebuild(&mut self, mesh: &TriangleMesh<'_>) {
         let mut boxes = std::mem::take(&mut self.scratch.boxes);
-        (0..mesh.triangle_count())
-            .into_par_iter()
-            .with_min_len(1 << 12)
-            .map(|i| mesh.hittable_bounds(i))
-            .collect_into_vec(&mut boxes);
-        build_bvh2_into(&boxes, &self.options, &mut self.scratch, &mut self.bvh);
+        // The boxes, and in the same pass the check (and centre bounds) the LBVH needs.
+        let all_valid = collect_boxes(
+            mesh.triangle_count(),
+            |i| mesh.hittable_bounds(i),
+            &mut boxes,
+        );
+        build_bvh2_into_checked(
+            &boxes,
+            all_valid,
+            &self.options,
+            &mut self.scratch,
+            &mut self.bvh,
+        );
         self.scratch.boxes = boxes;
         let collapse = CollapseOptions::for_pack_width(4);
         let wide = match self.options.layout {

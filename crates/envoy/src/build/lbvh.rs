@@ -27,7 +27,9 @@
 //!    output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
 //!    flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
 //!    from both sides, whose arrival order is known, was measured and made no difference:
-//!    uncontended swaps are cheap here). The node-to-parent step uses the range alone (the
+//!    uncontended swaps are cheap here). A node whose children are two leaves (about a third
+//!    of all nodes) is joined straight away by the walk over its leaves, without slots or flag
+//!    (measured 20% off this phase). The node-to-parent step uses the range alone (the
 //!    parent's split is `hi` for a left child, `lo − 1` for a right one), as in Apetrei, "Fast and Simple Agglomerative LBVH
 //!    Construction" (CGVC 2014), so no parent pointers are stored.
 //! 5. **Emission**: the children pair of the node split at `γ` is pair `γ` of an array of
@@ -551,58 +553,103 @@ struct BottomUp<'a, K> {
 impl<K: LbvhKey> BottomUp<'_, K> {
     /// Walks up from the leaves `start .. start + ids.len()`, writing their primitive ids.
     fn chunk(&self, start: usize, ids: &mut [u32]) {
-        let n = self.keys.len();
         let end = start + ids.len();
         let xor = |a: usize, b: usize| match self.keys.get(b) {
             Some(&kb) => self.keys[a] ^ kb,
             None => K::OUTSIDE,
         };
-        for (k, id_out) in (start..end).zip(ids.iter_mut()) {
+        let leaf = |k: usize, id_out: &mut u32| {
             let id = self.keys[k].id();
             *id_out = id;
             if let Some(next) = self.keys.get(k + PREFETCH) {
                 prefetch(&self.boxes[next.id() as usize]);
             }
             let b = self.boxes[id as usize];
-            let mut cur = Sub {
+            Sub {
                 bounds: b,
                 cost: self.c_isect * half_area(&b),
                 tag: 1,
-            };
+            }
+        };
+        let mut k = start;
+        // The xor of key k with key k − 1 (carried over from the previous step).
+        let mut prev = if k == 0 { K::OUTSIDE } else { xor(k, k - 1) };
+        while k < end {
+            let cur = leaf(k, &mut ids[k - start]);
+            let next = xor(k, k + 1);
             // Leaf k is the left child of split k when it shares more with key k + 1 than
             // with key k − 1 (Karras's direction test); the parent's split is the boundary
             // with the longer prefix.
-            let prev = if k == 0 { K::OUTSIDE } else { xor(k, k - 1) };
-            let (mut p, mut right) = if xor(k, k + 1) < prev {
-                (k, false)
+            if next >= prev {
+                self.walk(k - 1, true, cur);
+                prev = next;
+                k += 1;
+                continue;
+            }
+            let after = xor(k + 1, k + 2);
+            if k + 1 < end && after >= next {
+                // Leaves k and k + 1 are the two children of split k (about a third of all
+                // nodes): join them here, without their slots and flag.
+                let sib = leaf(k + 1, &mut ids[k + 1 - start]);
+                self.up_from(k, self.splits[k].load(Ordering::Relaxed), &cur, &sib);
+                prev = after;
+                k += 2;
             } else {
-                (k - 1, true)
-            };
-            loop {
-                let range = self.splits[p].load(Ordering::Relaxed);
-                let (lo, hi) = unpack_range(range);
-                let pair = &self.pairs[p];
-                pair.0[right as usize].store_sub(&cur);
-                // AcqRel: the first child's slot (stored before its swap) is visible to the
-                // second after its swap.
-                if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
-                    break;
-                }
-                let sib = pair.0[!right as usize].load_sub();
-                let (l, r) = if right { (sib, cur) } else { (cur, sib) };
-                cur = self.join(p, lo, hi, &l, &r);
-                if lo == 0 && hi == n - 1 {
-                    // The root: its record goes in the extra pair at the end.
-                    self.pairs[n - 1].0[0].store_sub(&cur);
-                    break;
-                }
-                (p, right) = if range & LEFT_CHILD != 0 {
-                    (hi, false)
-                } else {
-                    (lo - 1, true)
-                };
+                self.walk(k, false, cur);
+                prev = next;
+                k += 1;
             }
         }
+    }
+
+    /// Hands finished subtree `cur` to split `p` as its right (or left) child, and goes on up
+    /// while it arrives second.
+    #[inline(always)]
+    fn walk(&self, mut p: usize, mut right: bool, mut cur: Sub) {
+        loop {
+            let range = self.splits[p].load(Ordering::Relaxed);
+            let pair = &self.pairs[p];
+            pair.0[right as usize].store_sub(&cur);
+            // AcqRel: the first child's slot (stored before its swap) is visible to the
+            // second after its swap.
+            if self.flags[p].swap(self.epoch, Ordering::AcqRel) != self.epoch {
+                return;
+            }
+            let sib = pair.0[!right as usize].load_sub();
+            let (l, r) = if right { (sib, cur) } else { (cur, sib) };
+            let Some(up) = self.step(p, range, &l, &r, &mut cur) else {
+                return;
+            };
+            (p, right) = up;
+        }
+    }
+
+    /// Joins children `l` and `r` at split `p` and walks on from there.
+    #[inline(always)]
+    fn up_from(&self, p: usize, range: u64, l: &Sub, r: &Sub) {
+        let mut cur = *l;
+        if let Some((p, right)) = self.step(p, range, l, r, &mut cur) {
+            self.walk(p, right, cur);
+        }
+    }
+
+    /// Joins `l` and `r` at split `p` (packed `range`) into `cur`; returns where `cur` goes
+    /// next (split, right child?), or `None` at the root.
+    #[inline(always)]
+    fn step(&self, p: usize, range: u64, l: &Sub, r: &Sub, cur: &mut Sub) -> Option<(usize, bool)> {
+        let n = self.keys.len();
+        let (lo, hi) = unpack_range(range);
+        *cur = self.join(p, lo, hi, l, r);
+        if lo == 0 && hi == n - 1 {
+            // The root: its record goes in the extra pair at the end.
+            self.pairs[n - 1].0[0].store_sub(cur);
+            return None;
+        }
+        Some(if range & LEFT_CHILD != 0 {
+            (hi, false)
+        } else {
+            (lo - 1, true)
+        })
     }
 
     /// The node split at `p` over `[lo, hi]` from its finished children: box, cost, collapse

@@ -1,12 +1,12 @@
 //! Times the LBVH phases on the 1M-triangle sphere, warm (reused memory), and prints medians:
-//! `cargo run --release -p envoy --example build_phases -- THREADS [REPS] [cold]`.
+//! `cargo run --release -p envoy --example build_phases -- THREADS [REPS] [cold|bits63]`.
 //!
 //! "lbvh" is the tree build from triangle boxes (`build_lbvh_timed`: validity check, Morton
 //! keys, sort, radix tree, bottom-up pass, emission); "rebuild" is the whole
 //! `TriangleBvh::rebuild` from the mesh (triangle boxes and the leaf-ordered triangle copy
 //! included; with the binary layout, so that it does not include collapsing to a wide tree).
-//! With `cold`, every LBVH build also gets fresh buffers.
-use envoy::build::{BuildOptions, BuildScratch, Builder, build_lbvh_timed};
+//! With `cold`, every LBVH build also gets fresh buffers; with `bits63`, 63-bit Morton codes.
+use envoy::build::{BuildOptions, BuildScratch, Builder, MortonBits, build_lbvh_timed};
 use envoy::bvh::{Bvh2, Layout};
 use envoy::{Aabb, TriangleBvh};
 use std::time::Instant;
@@ -20,7 +20,8 @@ fn main() {
     let mut args = std::env::args().skip(1);
     let threads: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(1);
     let reps: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(7);
-    let cold = args.next().is_some_and(|s| s == "cold");
+    let mode = args.next().unwrap_or_default();
+    let cold = mode == "cold";
     let mesh = envoy::procedural::sphere(501, 1000);
     let n = mesh.triangle_count() as f64;
     let pool = rayon::ThreadPoolBuilder::new()
@@ -29,6 +30,11 @@ fn main() {
         .unwrap();
     let opts = BuildOptions {
         layout: Layout::Bvh2,
+        morton_bits: if mode == "bits63" {
+            MortonBits::Bits63
+        } else {
+            MortonBits::Bits30
+        },
         ..BuildOptions::with_builder(Builder::Lbvh)
     };
     pool.install(|| {
@@ -66,8 +72,9 @@ fn main() {
         }
         let m: Vec<f64> = cols.iter_mut().map(|c| median(c)).collect();
         println!(
-            "{threads} thr{}: lbvh {:.1} ms ({:.1} Mprims/s) = morton {:.1} sort {:.1} tree {:.1} bounds {:.1} emit {:.1} | rebuild {:.1} ms ({:.1} Mprims/s) | {} nodes, SAH {:.3} [medians of {reps}]",
+            "{threads} thr{}{}: lbvh {:.1} ms ({:.1} Mprims/s) = morton {:.1} sort {:.1} tree {:.1} bounds {:.1} emit {:.1} | rebuild {:.1} ms ({:.1} Mprims/s) | {} nodes, SAH {:.3} [medians of {reps}]",
             if cold { " cold" } else { "" },
+            if mode == "bits63" { " 63-bit" } else { "" },
             m[0],
             n / m[0] / 1e3,
             m[1],

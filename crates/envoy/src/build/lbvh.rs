@@ -27,11 +27,12 @@
 //!    output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
 //!    flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
 //!    from both sides, whose arrival order is known, was measured and made no difference:
-//!    uncontended swaps are cheap here). A node whose children are two leaves (about a third
-//!    of all nodes) is joined straight away by the walk over its leaves, without slots or flag
-//!    (measured 20% off this phase). The node-to-parent step uses the range alone (the
-//!    parent's split is `hi` for a left child, `lo − 1` for a right one), as in Apetrei, "Fast and Simple Agglomerative LBVH
-//!    Construction" (CGVC 2014), so no parent pointers are stored.
+//!    uncontended swaps are cheap here). A node whose children are two leaves (40% of the
+//!    internal nodes on the sphere) is joined straight away by the walk over its leaves,
+//!    without slots or flag (measured 20% off this phase). The node-to-parent step uses the
+//!    range alone (the parent's split is `hi` for a left child, `lo − 1` for a right one), as in
+//!    Apetrei, "Fast and Simple Agglomerative LBVH Construction" (CGVC 2014), so no parent
+//!    pointers are stored.
 //! 5. **Emission**: the children pair of the node split at `γ` is pair `γ` of an array of
 //!    `n − 1` pairs, i.e. the radix tree is already laid out like the flat [`Bvh2`]. Pairs
 //!    inside collapsed subtrees are dropped by one parallel prefix sum over "pair is live" flags
@@ -588,8 +589,8 @@ impl<K: LbvhKey> BottomUp<'_, K> {
             }
             let after = xor(k + 1, k + 2);
             if k + 1 < end && after >= next {
-                // Leaves k and k + 1 are the two children of split k (about a third of all
-                // nodes): join them here, without their slots and flag.
+                // Leaves k and k + 1 are the two children of split k (40% of all internal
+                // nodes on the sphere): join them here, without their slots and flag.
                 let sib = leaf(k + 1, &mut ids[k + 1 - start]);
                 self.up_from(k, self.splits[k].load(Ordering::Relaxed), &cur, &sib);
                 prev = after;

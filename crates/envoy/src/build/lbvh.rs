@@ -54,7 +54,9 @@
 //! - keeping a chunk's pending left children on a local stack instead of in their pair slot:
 //!   slower (the slot's line is written for the pair anyway); skipping the atomic swap for
 //!   nodes inside one chunk: no difference; prefetching the next leaves' boxes: 3–6 ms faster;
-//!   plain (non-atomic) slot stores through raw pointers: no measurable gain, so none.
+//!   plain (non-atomic) slot stores through raw pointers: no measurable gain, so none;
+//! - buffers allocated on huge pages (`MADV_HUGEPAGE`): cold builds (fresh buffers) 110 → 67 ms
+//!   on one thread, 81 → 42 ms on two; warm ones unchanged or slightly faster.
 
 use super::BuildOptions;
 use super::morton::{MortonBits, spread_bits_10_lookup, spread_bits_21};
@@ -256,9 +258,21 @@ fn unpack_range(range: u64) -> (usize, usize) {
     )
 }
 
-/// Grows `v` to at least `n` entries; existing entries keep their (stale) values.
+/// Makes room for `n` entries in `v`. When it must allocate, the old contents are dropped and
+/// the new memory is advised onto huge pages ([`crate::memory`]): first touching fresh pages is
+/// most of a cold build's extra time, and a 2 MiB page faults once where 4 KiB pages fault 512
+/// times (measured: see the module documentation).
+fn reserve_fresh<T>(v: &mut Vec<T>, n: usize) {
+    if v.capacity() < n {
+        *v = crate::memory::huge_vec(n);
+    }
+}
+
+/// Grows `v` to at least `n` entries; existing entries keep their (stale) values, or are reset
+/// to the default when the buffer has to grow.
 fn ensure_len<T: Default>(v: &mut Vec<T>, n: usize) {
     if v.len() < n {
+        reserve_fresh(v, n);
         v.resize_with(n, T::default);
     }
 }
@@ -335,11 +349,15 @@ fn build_with<K: LbvhKey>(
 
     let t = std::time::Instant::now();
     let code_bits = K::BITS.total_bits();
+    reserve_fresh(keys_tmp, keys.len());
     radix_sort_keys(keys, keys_tmp, 32, 32 + code_bits);
     timings.sort_ms = ms(t);
 
     let n = keys.len();
     debug_assert!((1..=MAX_PRIMS).contains(&n));
+    if out.prim_indices.len() < n {
+        reserve_fresh(&mut out.prim_indices, n);
+    }
     out.prim_indices.resize(n, 0);
     if n == 1 {
         out.nodes.clear();
@@ -431,6 +449,7 @@ fn morton_keys<K: LbvhKey>(
             id,
         )
     };
+    reserve_fresh(keys, ids.map_or(boxes.len(), <[u32]>::len));
     match ids {
         None => boxes
             .par_iter()
@@ -743,6 +762,7 @@ fn emit(pairs: &[Pair], live: &[AtomicU8], rank: &mut [u32], nodes: &mut Vec<Bvh
     if nodes.len() >= len {
         nodes.truncate(len);
     } else {
+        reserve_fresh(nodes, len);
         nodes.resize(len, Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
     }
     let rank = &*rank;

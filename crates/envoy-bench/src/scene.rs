@@ -122,20 +122,9 @@ pub fn light_position(bounds: &Aabb) -> Vec3 {
 /// from the hit point moved `1e-4 ·` (bounds diagonal) along the geometric normal (on the side
 /// the primary ray came from) to the light, ending at the light. Misses make no shadow ray.
 pub fn shadow_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit]) -> Vec<Ray> {
-    let bounds = mesh.summary().bounds;
-    let light = light_position(&bounds);
-    let eps = 1e-4 * bounds.extent().length();
-    primary
-        .iter()
-        .zip(hits)
-        .filter(|(_, h)| h.is_hit())
-        .map(|(r, h)| {
-            let [a, b, c] = mesh.triangle(h.prim as usize);
-            let mut n = (b - a).cross(c - a).normalize();
-            if n.dot(r.dir) > 0.0 {
-                n = -n;
-            }
-            let origin = r.at(h.t) + n * eps;
+    let light = light_position(&mesh.summary().bounds);
+    surface_points(mesh, primary, hits)
+        .map(|(origin, _)| {
             let to = light - origin;
             let dist = to.length();
             Ray::segment(origin, to / dist, 0.0, dist)
@@ -143,24 +132,36 @@ pub fn shadow_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit]) -> Ve
         .collect()
 }
 
-/// Diffuse bounce rays for the primary rays `primary` whose closest hits are `hits`: one per
-/// hit, leaving the surface on the side the primary ray came from, in a cosine-weighted
-/// direction (Malley's method: a uniform point on the unit disc lifted to the hemisphere),
-/// from a fixed seed.
-pub fn bounce_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit], seed: u64) -> Vec<Ray> {
-    let bounds = mesh.summary().bounds;
-    let eps = 1e-4 * bounds.extent().length();
-    let mut rng = envoy::rays::Pcg32::new(seed ^ 0xB0B0);
+/// For every primary hit: the hit point moved `1e-4 ·` (bounds diagonal) off the surface, and
+/// the unit geometric normal, both on the side the primary ray came from.
+fn surface_points<'a>(
+    mesh: &'a TriangleMesh<'_>,
+    primary: &'a [Ray],
+    hits: &'a [Hit],
+) -> impl Iterator<Item = (Vec3, Vec3)> + 'a {
+    let eps = 1e-4 * mesh.summary().bounds.extent().length();
     primary
         .iter()
         .zip(hits)
         .filter(|(_, h)| h.is_hit())
-        .map(|(r, h)| {
+        .map(move |(r, h)| {
             let [a, b, c] = mesh.triangle(h.prim as usize);
             let mut n = (b - a).cross(c - a).normalize();
             if n.dot(r.dir) > 0.0 {
                 n = -n;
             }
+            (r.at(h.t) + n * eps, n)
+        })
+}
+
+/// Diffuse bounce rays for the primary rays `primary` whose closest hits are `hits`: one per
+/// hit, leaving the surface on the side the primary ray came from, in a cosine-weighted
+/// direction (Malley's method: a uniform point on the unit disc lifted to the hemisphere),
+/// from a fixed seed.
+pub fn bounce_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit], seed: u64) -> Vec<Ray> {
+    let mut rng = envoy::rays::Pcg32::new(seed ^ 0xB0B0);
+    surface_points(mesh, primary, hits)
+        .map(|(origin, n)| {
             // An orthonormal frame about n (Duff et al. 2017).
             let sign = 1.0f32.copysign(n.z);
             let k = -1.0 / (sign + n.z);
@@ -175,7 +176,7 @@ pub fn bounce_rays(mesh: &TriangleMesh<'_>, primary: &[Ray], hits: &[Hit], seed:
             let (x, y) = (radius * phi.cos(), radius * phi.sin());
             let z = (1.0 - u1).max(0.0).sqrt();
             let dir = (t1 * x + t2 * y + n * z).normalize();
-            Ray::new(r.at(h.t) + n * eps, dir)
+            Ray::new(origin, dir)
         })
         .collect()
 }

@@ -23,8 +23,9 @@ const RAYS_PER_TASK: usize = 256;
 /// [`Layout::Bvh8`]) as SIMD packs of four (48 bytes each). Hits report the caller's original
 /// triangle index.
 ///
-/// For a scene that changes every frame, [`TriangleBvh::rebuild`] builds again into the same
-/// memory (the tree, the triangle copy and the builder's working buffers are all reused).
+/// For a scene that changes every frame, [`TriangleBvh::rebuild`] builds again reusing the
+/// builder's working buffers, the binary tree and (for [`Layout::Bvh2`]) the triangle copy; the
+/// wide layouts' nodes and packs are allocated afresh.
 #[derive(Debug)]
 pub struct TriangleBvh {
     bvh: Bvh2,
@@ -78,7 +79,8 @@ impl TriangleBvh {
     }
 
     /// Builds again over `mesh` (the same mesh after its vertices moved, or another one) with
-    /// the same options, reusing all memory from the previous build.
+    /// the same options, reusing the previous build's buffers where the layout allows (see the
+    /// type's documentation).
     pub fn rebuild(&mut self, mesh: &TriangleMesh<'_>) {
         let mut boxes = std::mem::take(&mut self.scratch.boxes);
         // The boxes, and in the same pass the check (and centre bounds) the LBVH needs.

@@ -123,7 +123,7 @@ fn record<C: Float>(
     }
 }
 
-/// The watertight Plücker test of [`intersect_pluecker`] for every ray of `packet` against
+/// The watertight Plücker test of [`super::intersect_pluecker`] for every ray of `packet` against
 /// triangle `tri` (id `prim`): lanes that hit within `[tmin, tmax]` get `tmax = t` and their
 /// hit recorded in `hits`. Returns the lanes hit.
 #[inline(always)]
@@ -180,7 +180,7 @@ pub fn intersect_packet_pluecker<C: Float>(
     ok
 }
 
-/// The Möller–Trumbore test of [`intersect_moller_trumbore`] (not watertight) for every ray of
+/// The Möller–Trumbore test of [`super::intersect_moller_trumbore`] (not watertight) for every ray of
 /// `packet` against `tri`; as [`intersect_packet_pluecker`].
 #[inline(always)]
 pub fn intersect_packet_moller_trumbore<C: Float>(

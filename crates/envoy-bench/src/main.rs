@@ -73,7 +73,7 @@ struct Args {
     seed: u64,
     /// Peers, comma-separated (default: every Envoy builder and, with the `embree` feature,
     /// embree-low, embree-medium, embree-high; also embree-{low,medium,high}-p16; with the
-    /// crate features obvhs-{bvh2,cwbvh}-<preset>, bvh-sah, parry-{binned,ploc}; or `all`).
+    /// crate features `obvhs-{bvh2,cwbvh}-<preset>`, `bvh-sah`, `parry-{binned,ploc}`; or `all`).
     #[arg(long)]
     peers: Option<String>,
     /// Folder for `<date>-<machine>.md`, `.csv` and `-<mesh>-<plot>.svg` (created if missing);

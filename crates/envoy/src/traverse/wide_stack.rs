@@ -31,6 +31,10 @@ pub(crate) const STACK_SIZE: usize = MAX_TREE_DEPTH as usize * 7 + 8;
 pub(crate) type StackEntry = (ChildRef, f32);
 
 /// A traversal stack; entries below the traversal's `sp` are initialised.
+///
+/// Uninitialised on purpose (hence the `unsafe` reads below, each covered by that invariant):
+/// zeroing its 7 KiB for every ray cost 3.4× on in-cache primary rays (10k-triangle sphere, one
+/// thread: 24.1 Mrays/s uninitialised, 7.0 zeroed; sponza primary 20.2 vs 6.0).
 pub(crate) type Stack = [MaybeUninit<StackEntry>; STACK_SIZE];
 
 /// A fresh, uninitialised stack (nothing is written until pushed).

@@ -64,8 +64,9 @@ pub fn run(a: &Args) -> Result<()> {
     let mesh = envoy::procedural::demo_scene(a.detail);
     let n = mesh.triangle_count();
     outln!(
-        "Envoy demo: built-in scene, {n} triangles, builder {}, {} threads",
+        "Envoy demo: built-in scene, {n} triangles, builder {}, layout {}, {} threads",
         a.builder,
+        a.layout,
         pool.current_num_threads()
     );
     pool.install(|| -> Result<()> {

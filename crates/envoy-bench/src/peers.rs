@@ -12,16 +12,9 @@ use crate::report::Work;
 use crate::rust_peers::{self, RayPeer};
 use anyhow::{Result, bail};
 use envoy::{BuildOptions, Builder, Hit, Layout, Ray, TriangleBvh, TriangleMesh};
-#[cfg(feature = "embree")]
-use rayon::prelude::*;
 
 #[cfg(feature = "embree")]
 use crate::embree;
-
-/// Rays per rayon task when a peer's batch query is a loop of single-ray calls (Envoy's own
-/// batch functions use the same size).
-#[cfg(feature = "embree")]
-const RAYS_PER_TASK: usize = 256;
 
 /// One peer: a library and its build settings (and, for Embree, the tracing API).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -426,21 +419,19 @@ impl<'a> Built<'a> {
         match self {
             Built::Envoy(bvh) => pool.install(|| bvh.intersect_batch(rays, hits)),
             #[cfg(feature = "embree")]
-            Built::Embree { scene, packets } => pool.install(|| {
-                rays.par_chunks(RAYS_PER_TASK)
-                    .zip(hits.par_chunks_mut(RAYS_PER_TASK))
-                    .for_each(|(rays, hits)| {
-                        if *packets {
-                            for (r, h) in rays.chunks(16).zip(hits.chunks_mut(16)) {
-                                scene.intersect16(r, h);
-                            }
-                        } else {
-                            for (r, h) in rays.iter().zip(hits) {
-                                *h = scene.intersect(r);
-                            }
+            Built::Embree { scene, packets } => {
+                rust_peers::for_each_chunk(pool, rays, hits, |rays, hits| {
+                    if *packets {
+                        for (r, h) in rays.chunks(16).zip(hits.chunks_mut(16)) {
+                            scene.intersect16(r, h);
                         }
-                    })
-            }),
+                    } else {
+                        for (r, h) in rays.iter().zip(hits) {
+                            *h = scene.intersect(r);
+                        }
+                    }
+                })
+            }
             Built::Rust(p) => p.intersect_batch(pool, rays, hits),
         }
     }
@@ -450,21 +441,19 @@ impl<'a> Built<'a> {
         match self {
             Built::Envoy(bvh) => pool.install(|| bvh.intersect_any_batch(rays, hits)),
             #[cfg(feature = "embree")]
-            Built::Embree { scene, packets } => pool.install(|| {
-                rays.par_chunks(RAYS_PER_TASK)
-                    .zip(hits.par_chunks_mut(RAYS_PER_TASK))
-                    .for_each(|(rays, hits)| {
-                        if *packets {
-                            for (r, h) in rays.chunks(16).zip(hits.chunks_mut(16)) {
-                                scene.occluded16(r, h);
-                            }
-                        } else {
-                            for (r, h) in rays.iter().zip(hits) {
-                                *h = scene.occluded(r);
-                            }
+            Built::Embree { scene, packets } => {
+                rust_peers::for_each_chunk(pool, rays, hits, |rays, hits| {
+                    if *packets {
+                        for (r, h) in rays.chunks(16).zip(hits.chunks_mut(16)) {
+                            scene.occluded16(r, h);
                         }
-                    })
-            }),
+                    } else {
+                        for (r, h) in rays.iter().zip(hits) {
+                            *h = scene.occluded(r);
+                        }
+                    }
+                })
+            }
             Built::Rust(p) => p.occluded_batch(pool, rays, hits),
         }
     }

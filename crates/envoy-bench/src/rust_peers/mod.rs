@@ -31,6 +31,19 @@ pub mod parry;
 /// Rays per rayon task in the batch loops (Envoy's own batch functions use the same size).
 const RAYS_PER_TASK: usize = 256;
 
+/// Runs `chunk` on matching chunks of `rays` and `hits`, [`RAYS_PER_TASK`] rays per rayon task
+/// on `pool`: the batch loop of every peer whose API answers one ray (or one packet) per call.
+pub fn for_each_chunk<F>(pool: &rayon::ThreadPool, rays: &[Ray], hits: &mut [Hit], chunk: F)
+where
+    F: Fn(&[Ray], &mut [Hit]) + Sync,
+{
+    pool.install(|| {
+        rays.par_chunks(RAYS_PER_TASK)
+            .zip(hits.par_chunks_mut(RAYS_PER_TASK))
+            .for_each(|(rays, hits)| chunk(rays, hits))
+    });
+}
+
 /// The work of one query, as far as a crate lets it be seen.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Counted {
@@ -65,31 +78,23 @@ pub trait RayPeer: Sync {
 
     /// Closest hits of `rays` into `hits`, spread over `pool`.
     fn intersect_batch(&self, pool: &rayon::ThreadPool, rays: &[Ray], hits: &mut [Hit]) {
-        pool.install(|| {
-            rays.par_chunks(RAYS_PER_TASK)
-                .zip(hits.par_chunks_mut(RAYS_PER_TASK))
-                .for_each(|(rays, hits)| {
-                    for (r, h) in rays.iter().zip(hits) {
-                        *h = self.intersect(r);
-                    }
-                })
+        for_each_chunk(pool, rays, hits, |rays, hits| {
+            for (r, h) in rays.iter().zip(hits) {
+                *h = self.intersect(r);
+            }
         });
     }
 
     /// Any-hit queries of `rays` into `hits` (a hit is recorded as [`occluded_hit`]).
     fn occluded_batch(&self, pool: &rayon::ThreadPool, rays: &[Ray], hits: &mut [Hit]) {
-        pool.install(|| {
-            rays.par_chunks(RAYS_PER_TASK)
-                .zip(hits.par_chunks_mut(RAYS_PER_TASK))
-                .for_each(|(rays, hits)| {
-                    for (r, h) in rays.iter().zip(hits) {
-                        *h = if self.occluded(r) {
-                            occluded_hit()
-                        } else {
-                            Hit::MISS
-                        };
-                    }
-                })
+        for_each_chunk(pool, rays, hits, |rays, hits| {
+            for (r, h) in rays.iter().zip(hits) {
+                *h = if self.occluded(r) {
+                    occluded_hit()
+                } else {
+                    Hit::MISS
+                };
+            }
         });
     }
 

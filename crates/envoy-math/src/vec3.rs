@@ -112,6 +112,16 @@ impl<L: Float> Vec3<L> {
     pub fn broadcast(v: Vec3<f32>) -> Self {
         Self::new(L::splat(v.x), L::splat(v.y), L::splat(v.z))
     }
+    /// [`Vec3::broadcast`] without a CPU check: `proof` is any value of `L`, which shows its
+    /// ISA is usable ([`Float::splat_like`]). The form for hot paths with native lane types.
+    #[inline(always)]
+    pub fn broadcast_like(proof: L, v: Vec3<f32>) -> Self {
+        Self::new(
+            proof.splat_like(v.x),
+            proof.splat_like(v.y),
+            proof.splat_like(v.z),
+        )
+    }
     /// Lane `i` as a scalar vector (panics when `i >= L::WIDTH`).
     #[inline(always)]
     pub fn lane(self, i: usize) -> Vec3<f32> {

@@ -241,7 +241,7 @@ fn packets(
     /// Closest hits of `rays` in packets of `C`, returning a checksum.
     #[inline(always)]
     fn run<C: Float>(rays: &[Ray], tris: &[[Vec3; 3]]) -> f32 {
-        let lanes = C::splat(0.0).to_array().as_ref().len();
+        let lanes = C::WIDTH;
         let mut sum = 0.0;
         for chunk in rays.chunks(lanes) {
             let mut p = RayPacket::<C>::new(chunk);

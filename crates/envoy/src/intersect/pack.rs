@@ -275,19 +275,12 @@ impl<C: Float> PackRay<C> {
         // One checked constructor; the other broadcasts reuse its proof (`splat_like`), so a
         // native type's CPU check runs once per ray, not thirteen times.
         let tmin = C::splat(ray.tmin);
-        let v = |a: [f32; 3]| {
-            Vec3::new(
-                tmin.splat_like(a[0]),
-                tmin.splat_like(a[1]),
-                tmin.splat_like(a[2]),
-            )
-        };
         Self {
-            origin: v(ray.origin.to_array()),
-            dir: v(ray.dir.to_array()),
+            origin: Vec3::broadcast_like(tmin, ray.origin),
+            dir: Vec3::broadcast_like(tmin, ray.dir),
             tmin,
-            origin_perm: v(ray.origin_perm),
-            shear: v(ray.shear),
+            origin_perm: Vec3::broadcast_like(tmin, ray.origin_perm.into()),
+            shear: Vec3::broadcast_like(tmin, ray.shear.into()),
             perm: ray.perm,
         }
     }

@@ -43,7 +43,7 @@ impl<C: Float> RayPacket<C> {
     /// The packet of `rays` (at most `N`; lanes past `rays.len()` are inactive). Panics when
     /// given more rays than lanes.
     pub fn new(rays: &[Ray]) -> Self {
-        let lanes = C::splat(0.0).to_array().as_ref().len();
+        let lanes = C::WIDTH;
         assert!(rays.len() <= lanes, "{} rays for {lanes} lanes", rays.len());
         let column = |f: &dyn Fn(&Ray) -> f32| {
             let mut a = C::splat(0.0).to_array();
@@ -134,7 +134,7 @@ pub fn intersect_packet_pluecker<C: Float>(
     prim: u32,
 ) -> C::Mask {
     let s = packet.tmin;
-    let splat = |p: Vec3| Vec3::new(s.splat_like(p.x), s.splat_like(p.y), s.splat_like(p.z));
+    let splat = |p: Vec3| Vec3::broadcast_like(s, p);
     let d = packet.dir;
     // Lane-wise the operations of `intersect_pluecker`, in the same order.
     let v0 = splat(tri[0]) - packet.origin;
@@ -190,7 +190,7 @@ pub fn intersect_packet_moller_trumbore<C: Float>(
     prim: u32,
 ) -> C::Mask {
     let s = packet.tmin;
-    let splat = |p: Vec3| Vec3::new(s.splat_like(p.x), s.splat_like(p.y), s.splat_like(p.z));
+    let splat = |p: Vec3| Vec3::broadcast_like(s, p);
     let d = packet.dir;
     let zero = s.splat_like(0.0);
     let one = s.splat_like(1.0);
@@ -335,7 +335,7 @@ mod tests {
     }
 
     fn check<C: Float>() {
-        let lanes = C::splat(0.0).to_array().as_ref().len();
+        let lanes = C::WIDTH;
         let (rays, tris, boxes) = cases(lanes as u64);
         let (mut tri_hits, mut box_hits, mut box_misses) = (0, 0, 0);
         for chunk in rays.chunks(lanes) {

@@ -20,20 +20,7 @@ fn check_all(mesh: &TriangleMesh<'_>, rays: &[Ray]) -> TriangleBvh {
     for opts in option_variants() {
         let bvh = TriangleBvh::build(mesh, &opts);
         check_tree(mesh, &bvh, &opts).unwrap();
-        for (ray, &w) in rays.iter().zip(&want) {
-            if let Err(e) = check_ray_with(mesh, &bvh, ray, w) {
-                panic!("{e}\n  options {opts:?}");
-            }
-        }
-        let mut hits = vec![Hit::MISS; rays.len()];
-        bvh.intersect_batch(rays, &mut hits);
-        for (ray, h) in rays.iter().zip(&hits) {
-            assert_eq!(
-                h.to_option(),
-                bvh.intersect(ray),
-                "batch vs single, {ray:?}"
-            );
-        }
+        check_rays_and_batch(mesh, &bvh, rays, &want, &format!("options {opts:?}"));
     }
     TriangleBvh::build(mesh, &BuildOptions::default())
 }

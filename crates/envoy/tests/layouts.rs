@@ -66,20 +66,7 @@ fn check_layouts(mesh: &TriangleMesh<'_>, rays: &[Ray], builders: &[Builder]) {
             for isa in isas {
                 bvh.set_isa(isa);
                 let what = format!("{builder}/{layout}/{}", isa.get().name());
-                for (ray, &w) in rays.iter().zip(&want) {
-                    if let Err(e) = check_ray_with(mesh, &bvh, ray, w) {
-                        panic!("{what}: {e}");
-                    }
-                }
-                let mut hits = vec![Hit::MISS; rays.len()];
-                bvh.intersect_batch(rays, &mut hits);
-                for (ray, h) in rays.iter().zip(&hits) {
-                    assert_eq!(
-                        h.to_option(),
-                        bvh.intersect(ray),
-                        "{what}: batch vs single, {ray:?}"
-                    );
-                }
+                let hits = check_rays_and_batch(mesh, &bvh, rays, &want, &what);
                 let mut any = vec![Hit::MISS; rays.len()];
                 bvh.intersect_any_batch(rays, &mut any);
                 for (ray, (a, c)) in rays.iter().zip(any.iter().zip(&hits)) {

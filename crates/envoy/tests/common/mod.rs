@@ -253,6 +253,33 @@ pub fn check_ray_with(
     Ok(())
 }
 
+/// Every ray of `rays` through [`check_ray_with`] against the oracle's answers `want`, then
+/// the closest-hit batch against the per-ray answers; returns the batch's hits. Panics naming
+/// `what` (the configuration) on the first disagreement.
+pub fn check_rays_and_batch(
+    mesh: &TriangleMesh<'_>,
+    bvh: &TriangleBvh,
+    rays: &[Ray],
+    want: &[Option<Hit>],
+    what: &str,
+) -> Vec<Hit> {
+    for (ray, &w) in rays.iter().zip(want) {
+        if let Err(e) = check_ray_with(mesh, bvh, ray, w) {
+            panic!("{what}: {e}");
+        }
+    }
+    let mut hits = vec![Hit::MISS; rays.len()];
+    bvh.intersect_batch(rays, &mut hits);
+    for (ray, h) in rays.iter().zip(&hits) {
+        assert_eq!(
+            h.to_option(),
+            bvh.intersect(ray),
+            "{what}: batch vs single, {ray:?}"
+        );
+    }
+    hits
+}
+
 /// Structural checks on a built tree: `validate` with the triangle boxes, exactly the finite
 /// triangles present once each, and the build limits respected.
 pub fn check_tree(

@@ -212,12 +212,16 @@ fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, C>(
         }
         return;
     }
-    // Per in-flight slot: the ray index (`usize::MAX`: idle), its walk, its query and its
-    // stack, each in its own array and rewritten field by field, so that starting a ray moves
-    // no large value (a move of a few hundred bytes becomes an out-of-line `memcpy` call).
+    // Per in-flight slot: the ray index (or one of the two markers), its walk, its query and
+    // its stack, each in its own array and rewritten field by field, so that starting a ray
+    // moves no large value (a move of a few hundred bytes becomes an out-of-line `memcpy`).
+    /// The slot's ray has finished; start the next one in it.
+    const NEEDS_RAY: usize = usize::MAX;
+    /// No ray is left for the slot.
+    const DRAINED: usize = usize::MAX - 1;
     let mut stacks: [Stack; IN_FLIGHT] = [const { new_stack() }; IN_FLIGHT];
     let idle = Ray::new(Vec3::ZERO, Vec3::new(0.0, 0.0, 1.0));
-    let mut index = [usize::MAX; IN_FLIGHT];
+    let mut index = [NEEDS_RAY; IN_FLIGHT];
     let mut walks: [WideTraversal<B>; IN_FLIGHT] =
         std::array::from_fn(|_| WideTraversal::new(proof, &idle));
     let mut queries: [PackQuery<'_, L, P, ANY>; IN_FLIGHT] =
@@ -225,12 +229,12 @@ fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, C>(
     let mut next = 0;
     let mut busy = IN_FLIGHT;
     for k in (0..IN_FLIGHT).cycle() {
-        if index[k] == usize::MAX {
+        if index[k] == NEEDS_RAY {
             // Start the next valid ray here (invalid rays are answered on the way: a miss).
             loop {
                 let Some(ray) = rays.get(next) else {
                     busy -= 1;
-                    index[k] = usize::MAX - 1;
+                    index[k] = DRAINED;
                     break;
                 };
                 counters.ray_traced();
@@ -248,12 +252,12 @@ fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, C>(
             }
         }
         let i = index[k];
-        if i >= usize::MAX - 1 {
+        if i == DRAINED {
             continue;
         }
         if !walks[k].step(nodes, &mut queries[k], counters, &mut stacks[k]) {
             hits[i] = finish(&queries[k]);
-            index[k] = usize::MAX;
+            index[k] = NEEDS_RAY;
         }
     }
 }

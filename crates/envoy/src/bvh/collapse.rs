@@ -112,6 +112,7 @@ pub fn collapse<const W: usize>(
         p,
         out: &mut out,
         prims: Vec::new(),
+        walk: Vec::new(),
     };
     let root = &bvh.nodes[0];
     if table[0].split[0] == 0 {
@@ -210,6 +211,8 @@ struct Emitter<'a, const W: usize> {
     out: &'a mut WideBvh<W>,
     /// Scratch: the primitives of the leaf being emitted.
     prims: Vec<u32>,
+    /// Scratch: the binary nodes still to visit below that leaf.
+    walk: Vec<u32>,
 }
 
 impl<const W: usize> Emitter<'_, W> {
@@ -217,12 +220,13 @@ impl<const W: usize> Emitter<'_, W> {
     fn internal(&mut self, n: u32) -> u32 {
         let node = &self.bvh.nodes[n as usize];
         let k = self.table[n as usize].split[0] as usize;
-        let mut slots = Vec::with_capacity(W);
-        self.gather(node.first, k, &mut slots);
-        self.gather(node.first + 1, W - k, &mut slots);
+        // At most W slots; an array, since this runs once per wide node.
+        let (mut slots, mut used) = ([0u32; W], 0);
+        self.gather(node.first, k, &mut slots, &mut used);
+        self.gather(node.first + 1, W - k, &mut slots, &mut used);
         let index = self.out.nodes.len() as u32;
         self.out.nodes.push(WideNode::EMPTY);
-        for (s, &c) in slots.iter().enumerate() {
+        for (s, &c) in slots[..used].iter().enumerate() {
             let child = &self.bvh.nodes[c as usize];
             let r = if self.table[c as usize].split[0] == 0 {
                 self.leaf(c)
@@ -235,18 +239,20 @@ impl<const W: usize> Emitter<'_, W> {
     }
 
     /// The binary nodes that fill `m` slots for subtree `n`, per the table.
-    fn gather(&self, n: u32, mut m: usize, slots: &mut Vec<u32>) {
+    /// Appended to `slots[..*used]`.
+    fn gather(&self, n: u32, mut m: usize, slots: &mut [u32; W], used: &mut usize) {
         let e = &self.table[n as usize];
         while m > 1 && e.split[m - 1] == 0 {
             m -= 1;
         }
         if m == 1 {
-            slots.push(n);
+            slots[*used] = n;
+            *used += 1;
         } else {
             let k = e.split[m - 1] as usize;
             let first = self.bvh.nodes[n as usize].first;
-            self.gather(first, k, slots);
-            self.gather(first + 1, m - k, slots);
+            self.gather(first, k, slots, used);
+            self.gather(first + 1, m - k, slots, used);
         }
     }
 
@@ -254,15 +260,16 @@ impl<const W: usize> Emitter<'_, W> {
     /// as a subtree of wide nodes over chunks of the leaf).
     fn leaf(&mut self, n: u32) -> ChildRef {
         self.prims.clear();
-        let mut stack = vec![n];
-        while let Some(i) = stack.pop() {
+        self.walk.clear();
+        self.walk.push(n);
+        while let Some(i) = self.walk.pop() {
             let node = &self.bvh.nodes[i as usize];
             if node.is_leaf() {
                 let range = node.first as usize..(node.first + node.count) as usize;
                 self.prims.extend_from_slice(&self.bvh.prim_indices[range]);
             } else {
-                stack.push(node.first + 1);
-                stack.push(node.first);
+                self.walk.push(node.first + 1);
+                self.walk.push(node.first);
             }
         }
         let first_pack = self.out.pack_count() as u32;

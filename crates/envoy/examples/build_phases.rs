@@ -1,12 +1,13 @@
 //! Times the LBVH phases on the 1M-triangle sphere, warm (reused memory), and prints medians:
-//! `cargo run --release -p envoy --example build_phases -- THREADS [REPS] [cold|bits63]`.
+//! `cargo run --release -p envoy --example build_phases -- THREADS [REPS] [cold|bits63|karras]`.
 //!
 //! "lbvh" is the tree build from triangle boxes (`build_lbvh_timed`: validity check, Morton
 //! keys, sort, radix tree, bottom-up pass, emission); "rebuild" is the whole
 //! `TriangleBvh::rebuild` from the mesh (triangle boxes and the leaf-ordered triangle copy
 //! included; with the binary layout, so that it does not include collapsing to a wide tree).
-//! With `cold`, every LBVH build also gets fresh buffers; with `bits63`, 63-bit Morton codes.
-use envoy::build::{BuildOptions, BuildScratch, Builder, MortonBits, build_lbvh_timed};
+//! With `cold`, every LBVH build also gets fresh buffers; with `bits63`, 63-bit Morton codes;
+//! with `karras`, Karras's radix tree and bottom-up pass instead of the top-down pass.
+use envoy::build::{BuildOptions, BuildScratch, Builder, LbvhTree, MortonBits, build_lbvh_timed};
 use envoy::bvh::{Bvh2, Layout};
 use envoy::{Aabb, TriangleBvh};
 use std::time::Instant;
@@ -34,6 +35,11 @@ fn main() {
             MortonBits::Bits63
         } else {
             MortonBits::Bits30
+        },
+        lbvh_tree: if mode == "karras" {
+            LbvhTree::Karras
+        } else {
+            LbvhTree::TopDown
         },
         ..BuildOptions::with_builder(Builder::Lbvh)
     };

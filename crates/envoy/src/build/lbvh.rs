@@ -58,6 +58,8 @@
 //! - buffers allocated on huge pages (`MADV_HUGEPAGE`): cold builds (fresh buffers) 110 → 67 ms
 //!   on one thread, 81 → 42 ms on two; warm ones unchanged or slightly faster.
 
+mod top_down;
+
 use super::BuildOptions;
 use super::morton::{MortonBits, spread_bits_10_lookup, spread_bits_21};
 use super::radix_sort::{RadixKey, radix_sort_keys};
@@ -75,6 +77,21 @@ const INTERNAL: u32 = 1 << 31;
 /// The most primitives an LBVH holds: node tags keep one bit for [`INTERNAL`].
 pub(crate) const MAX_PRIMS: usize = (1 << 31) - 1;
 
+/// How the LBVH makes its binary radix tree from the sorted keys. Both give the same tree, bit
+/// for bit; they differ in speed and in how they use the cores.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum LbvhTree {
+    /// Recursion from the root: each node's split by binary search inside its range, bounds
+    /// and leaf collapse on the way back up, subtrees in parallel ([`top_down`]). Fastest on
+    /// CPUs (measured: see the module documentation).
+    #[default]
+    TopDown,
+    /// Karras's fully parallel construction: every internal node's range and split found
+    /// independently, then a bottom-up pass with atomic arrival flags for the bounds and the
+    /// collapse, then emission (steps 3–5 above). The GPU-style algorithm of the paper.
+    Karras,
+}
+
 /// Phase timings of one LBVH build, in milliseconds (for the build benchmark).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LbvhTimings {
@@ -82,11 +99,14 @@ pub struct LbvhTimings {
     pub morton_ms: f64,
     /// Radix sort of the keys.
     pub sort_ms: f64,
-    /// Binary radix tree (every internal node's range and split).
+    /// Binary radix tree (every internal node's range and split). With [`LbvhTree::TopDown`]
+    /// this one pass also makes the bounds and the leaf collapse.
     pub tree_ms: f64,
-    /// The bottom-up pass: bounds, SAH costs, leaf collapse and the nodes in output form.
+    /// The bottom-up pass: bounds, SAH costs, leaf collapse and the nodes in output form
+    /// ([`LbvhTree::Karras`] only; 0 for the top-down pass, which does this in `tree_ms`).
     pub bounds_ms: f64,
-    /// Emission: dropping collapsed pairs and writing the flat node array.
+    /// Emission: dropping collapsed pairs and writing the flat node array (top-down: copying
+    /// the parallel subtrees into place; 0 on one thread, which builds in place).
     pub collapse_ms: f64,
 }
 
@@ -244,6 +264,8 @@ pub(crate) struct LbvhScratch {
     live: Vec<AtomicU8>,
     /// Per split: its pair's position among the live pairs.
     rank: Vec<u32>,
+    /// The top-down pass's buffers.
+    top_down: top_down::TopDownScratch,
 }
 
 /// Set in a split's packed range when the node is its parent's left child.
@@ -364,6 +386,20 @@ fn build_with<K: LbvhKey>(
         let id = keys[0].id();
         out.nodes.push(Bvh2Node::leaf(boxes[id as usize], 0, 1));
         out.prim_indices[0] = id;
+        return timings;
+    }
+
+    if options.lbvh_tree == LbvhTree::TopDown {
+        top_down::build(
+            keys,
+            boxes,
+            options.max_leaf_size,
+            options.sah.traversal,
+            options.sah.intersection,
+            &mut scratch.top_down,
+            out,
+            &mut timings,
+        );
         return timings;
     }
 
@@ -945,5 +981,52 @@ mod tests {
     #[test]
     fn one_and_two_threads_give_the_same_tree() {
         assert_same_tree_on_one_and_two_threads(&random_boxes(100_000, 3), Builder::Lbvh);
+    }
+
+    #[test]
+    fn top_down_and_karras_give_the_same_tree() {
+        // Bit for bit, on one thread (one part, built in place) and on two and three (parts
+        // built apart and copied into place), with and without collapse, for both key lengths.
+        let same = vec![Aabb::from_point(Vec3::ONE); 9000];
+        let mut clustered = random_boxes(30_000, 9);
+        for b in clustered.iter_mut().step_by(3) {
+            *b = Aabb::from_point(Vec3::splat(0.5));
+        }
+        let inputs = [
+            random_boxes(2, 1),
+            random_boxes(3, 2),
+            random_boxes(9, 3),
+            random_boxes(5000, 4),
+            random_boxes(70_000, 5),
+            same,
+            clustered,
+        ];
+        for boxes in &inputs {
+            for bits in [MortonBits::Bits30, MortonBits::Bits63] {
+                for leaf in [1, 4, 8] {
+                    for threads in [1, 2, 3] {
+                        let pool = rayon::ThreadPoolBuilder::new()
+                            .num_threads(threads)
+                            .build()
+                            .unwrap();
+                        let build = |tree| {
+                            let opts = BuildOptions {
+                                builder: Builder::Lbvh,
+                                max_leaf_size: leaf,
+                                morton_bits: bits,
+                                lbvh_tree: tree,
+                                ..BuildOptions::default()
+                            };
+                            pool.install(|| build_bvh2(boxes, &opts))
+                        };
+                        let (a, b) = (build(LbvhTree::TopDown), build(LbvhTree::Karras));
+                        let what = format!("n {} leaf {leaf} threads {threads}", boxes.len());
+                        assert_eq!(a.nodes, b.nodes, "{what}");
+                        assert_eq!(a.prim_indices, b.prim_indices, "{what}");
+                        a.validate(Some(boxes)).unwrap();
+                    }
+                }
+            }
+        }
     }
 }

@@ -29,7 +29,7 @@ pub mod sah;
 pub mod sbvh;
 pub mod trbvh;
 
-pub use lbvh::LbvhTimings;
+pub use lbvh::{LbvhTimings, LbvhTree};
 pub use morton::MortonBits;
 pub use sbvh::SbvhOptions;
 
@@ -135,6 +135,8 @@ pub struct BuildOptions {
     pub sah: SahCost,
     /// Morton code length for the LBVH builder.
     pub morton_bits: MortonBits,
+    /// How the LBVH builder makes its radix tree (the same tree either way).
+    pub lbvh_tree: LbvhTree,
     /// Spatial-split settings for the SBVH builder.
     pub sbvh: SbvhOptions,
     /// The node layout a [`crate::TriangleBvh`] traces (the builders themselves always make a
@@ -165,6 +167,7 @@ impl Default for BuildOptions {
             max_depth: MAX_DEPTH,
             sah: SahCost::default(),
             morton_bits: MortonBits::default(),
+            lbvh_tree: LbvhTree::default(),
             sbvh: SbvhOptions::default(),
             layout: Layout::default(),
             optimize: None,

@@ -471,9 +471,14 @@ pub(crate) fn morton_keys<K: LbvhKey>(
         Vec3::new(scale(e.x), scale(e.y), scale(e.z)),
     );
     let max = cells as f32;
-    // `clamp` also keeps rounding at the top edge inside the grid; the float-to-int cast
+    // Compare-and-select keeps rounding at the top edge inside the grid and maps NaN to 0
+    // (both comparisons fail), and compiles to one instruction each, unlike `clamp`; the cast
     // saturates, so nothing here can go out of range.
-    let cell = |v: f32, o: f32, s: f32| ((v - o) * s).clamp(0.0, max) as u32;
+    let cell = |v: f32, o: f32, s: f32| {
+        let q = (v - o) * s;
+        let q = if q > 0.0 { q } else { 0.0 };
+        (if q < max { q } else { max }) as u32
+    };
     let key = |b: &Aabb, id: u32| {
         let c = b.min + b.max;
         K::pack(
@@ -485,19 +490,31 @@ pub(crate) fn morton_keys<K: LbvhKey>(
             id,
         )
     };
-    reserve_fresh(keys, ids.map_or(boxes.len(), <[u32]>::len));
+    let n = ids.map_or(boxes.len(), <[u32]>::len);
+    // A warm buffer is only overwritten; a cold one is initialised once.
+    ensure_len(keys, n);
+    keys.truncate(n);
+    // Plain loops over chunks, so that the key computation is inlined into them.
+    const KEY_CHUNK: usize = 1 << 12;
     match ids {
-        None => boxes
-            .par_iter()
+        None => keys
+            .par_chunks_mut(KEY_CHUNK)
+            .zip(boxes.par_chunks(KEY_CHUNK))
             .enumerate()
-            .with_min_len(1 << 12)
-            .map(|(i, b)| key(b, i as u32))
-            .collect_into_vec(keys),
-        Some(ids) => ids
-            .par_iter()
-            .with_min_len(1 << 12)
-            .map(|&i| key(&boxes[i as usize], i))
-            .collect_into_vec(keys),
+            .for_each(|(c, (keys, boxes))| {
+                let base = (c * KEY_CHUNK) as u32;
+                for (j, (k, b)) in keys.iter_mut().zip(boxes).enumerate() {
+                    *k = key(b, base + j as u32);
+                }
+            }),
+        Some(ids) => keys
+            .par_chunks_mut(KEY_CHUNK)
+            .zip(ids.par_chunks(KEY_CHUNK))
+            .for_each(|(keys, ids)| {
+                for (k, &i) in keys.iter_mut().zip(ids) {
+                    *k = key(&boxes[i as usize], i);
+                }
+            }),
     }
 }
 

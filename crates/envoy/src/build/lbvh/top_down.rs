@@ -62,6 +62,7 @@ enum Child {
 struct TopNode {
     lo: usize,
     hi: usize,
+    gamma: usize,
     left: Child,
     right: Child,
 }
@@ -95,6 +96,24 @@ fn node_of(s: &Sub, lo: usize, base: u32) -> Bvh2Node {
     } else {
         Bvh2Node::leaf(s.bounds, lo as u32, s.tag)
     }
+}
+
+/// How many nodes ahead of the output cursor the scan asks for lines.
+const WRITE_AHEAD: usize = 64;
+
+/// Asks for the cache line at `p` in a state ready for writing. Any address will do: a
+/// prefetch never faults and never dereferences.
+#[inline(always)]
+fn prefetch_write<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_ET0, _mm_prefetch};
+        // SAFETY: `_mm_prefetch` only hints the cache (an invalid address is ignored), and
+        // SSE, its target feature, is part of every x86_64 target.
+        unsafe { _mm_prefetch::<_MM_HINT_ET0>(p.cast()) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 /// A node of the scan whose left child is finished and whose right child is being built.
@@ -177,6 +196,9 @@ impl<K: LbvhKey> Subtree<'_, K> {
                 return cur;
             }
             let slot = out.len();
+            // The output is written in one forward sweep (with small rewinds): ask for its
+            // lines ahead, for writing.
+            prefetch_write(out.as_ptr().wrapping_add(slot + WRITE_AHEAD));
             // The pair's place, filled when the node closes.
             out.push(Bvh2Node::internal(Aabb::EMPTY, 0));
             out.push(Bvh2Node::internal(Aabb::EMPTY, 0));
@@ -211,102 +233,89 @@ impl<K: LbvhKey> Subtree<'_, K> {
 }
 
 /// Splits `[lo, hi]` serially down to ranges of at most `part` keys, which become the parallel
-/// subtrees (`parts`, in key order); returns the child that stands for the range.
+/// subtrees (`parts`, in key order, each with the number of top nodes before it in split
+/// order); returns the child that stands for the range.
 fn split_top<K: LbvhKey>(
     keys: &[K],
-    lo: usize,
-    hi: usize,
+    (lo, hi): (usize, usize),
     part: usize,
     tops: &mut Vec<TopNode>,
-    parts: &mut Vec<(usize, usize)>,
+    parts: &mut Vec<Part>,
 ) -> Child {
     if hi - lo < part {
-        parts.push((lo, hi));
+        // Counted once all top nodes are known (see `build`).
+        parts.push(Part {
+            lo,
+            hi,
+            tops_before: 0,
+        });
         return Child::Part(parts.len() - 1);
     }
     let gamma = split(keys, lo, hi);
-    let left = split_top(keys, lo, gamma, part, tops, parts);
-    let right = split_top(keys, gamma + 1, hi, part, tops, parts);
+    let left = split_top(keys, (lo, gamma), part, tops, parts);
+    let right = split_top(keys, (gamma + 1, hi), part, tops, parts);
     tops.push(TopNode {
         lo,
         hi,
+        gamma,
         left,
         right,
     });
     Child::Top(tops.len() - 1)
 }
 
-/// A finished parallel subtree: its root and where its buffer goes in the output.
-struct PartRoot {
+/// A subtree built by one task: its keys `[lo, hi]` and how many top nodes' pairs come before
+/// it in split order.
+#[derive(Clone, Copy)]
+struct Part {
+    lo: usize,
+    hi: usize,
+    tops_before: usize,
+}
+
+/// A finished part: its root and its place in the output.
+#[derive(Clone, Copy)]
+struct PartOut {
     root: Sub,
-    offset: u32,
+    /// The part's first node in the output.
+    offset: usize,
+    /// Its number of nodes.
+    len: usize,
 }
 
-/// The top of the tree, laid out and joined over its finished parts.
-struct Top<'a> {
-    tops: &'a [TopNode],
-    parts: &'a [(usize, usize)],
-    roots: &'a mut [PartRoot],
-    part_lens: &'a [usize],
-    /// Per top node: its children pair's index in the output.
-    slots: Vec<u32>,
-    cursor: u32,
-    collapse: &'a Collapse,
-}
-
-impl Top<'_> {
-    /// Gives every part and every top node's pair its place, in split order.
-    fn place(&mut self, c: Child) {
-        match c {
-            Child::Part(p) => {
-                self.roots[p].offset = self.cursor;
-                self.cursor += self.part_lens[p] as u32;
-            }
-            Child::Top(t) => {
-                self.place(self.tops[t].left);
-                self.slots[t] = self.cursor;
-                self.cursor += 2;
-                self.place(self.tops[t].right);
-            }
+/// Builds `parts` (consecutive, in key order) one after the other onto `out`, leaving room for
+/// the top nodes' pairs that come between them; `ids` holds the primitive ids from key `id0`
+/// on. Returns each part's root and first node, both as indices within `out`.
+fn build_group<K: LbvhKey>(
+    whole: &Subtree<'_, K>,
+    parts: &[Part],
+    out: &mut Vec<Bvh2Node>,
+    ids: &mut [u32],
+    id0: usize,
+) -> Vec<PartOut> {
+    let mut done = Vec::with_capacity(parts.len());
+    for (i, p) in parts.iter().enumerate() {
+        if i > 0 {
+            let room = 2 * (p.tops_before - parts[i - 1].tops_before);
+            out.resize(out.len() + room, Bvh2Node::internal(Aabb::EMPTY, 0));
         }
+        let offset = out.len();
+        let root = whole.build(p.lo, p.hi, out, ids, id0);
+        let len = out.len() - offset;
+        done.push(PartOut { root, offset, len });
     }
-
-    /// Joins the top node `c` from its children (top nodes never collapse: they hold more
-    /// primitives than a leaf may) and writes its pair; returns its subtree and first
-    /// primitive.
-    fn join(&self, c: Child, nodes: &mut [Bvh2Node]) -> (Sub, usize) {
-        match c {
-            Child::Part(p) => {
-                let mut s = self.roots[p].root;
-                if s.tag & INTERNAL != 0 {
-                    s.tag += self.roots[p].offset;
-                }
-                (s, self.parts[p].0)
-            }
-            Child::Top(t) => {
-                let node = &self.tops[t];
-                let (l, l_lo) = self.join(node.left, nodes);
-                let (r, r_lo) = self.join(node.right, nodes);
-                let bounds = l.bounds.union_finite(r.bounds);
-                let cost = self.collapse.c_trav * half_area(&bounds) + l.cost + r.cost;
-                debug_assert!(node.hi - node.lo + 1 > self.collapse.max_leaf as usize);
-                let slot = self.slots[t] as usize;
-                nodes[slot] = node_of(&l, l_lo, 0);
-                nodes[slot + 1] = node_of(&r, r_lo, 0);
-                let s = Sub {
-                    bounds,
-                    cost,
-                    tag: INTERNAL | slot as u32,
-                };
-                (s, node.lo)
-            }
-        }
-    }
+    done
 }
 
 /// Builds the tree over the sorted, distinct `keys` (at least 2) into `out`, recording the
-/// pass in `timings.tree_ms` (tree, bounds and collapse together) and the copy of the parallel
-/// parts into place in `timings.collapse_ms`.
+/// pass in `timings.tree_ms` (tree, bounds and collapse together) and the copy of the other
+/// threads' parts into place in `timings.collapse_ms`.
+///
+/// The parts are dealt to one group per thread (consecutive parts, equal key counts). Group 0
+/// starts the output, so it builds straight into it; the others build into their own buffers,
+/// appended afterwards with their child indices offset. Every top node's pair has a fixed
+/// place between the parts (top nodes hold more primitives than a leaf may, so they never
+/// collapse), which is left free and filled last.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn build<K: LbvhKey>(
     keys: &[K],
@@ -324,99 +333,158 @@ pub(super) fn build<K: LbvhKey>(
         c_trav,
         c_isect,
     };
-    let t = std::time::Instant::now();
-    let threads = rayon::current_num_threads();
-    // Parts small enough for every thread to get several (rayon balances them), large enough
-    // that the serial top stays a few hundred nodes and no top node could be a leaf.
-    let part = if threads == 1 {
-        n
-    } else {
-        (n / (8 * threads)).max(1 << 12).max(max_leaf as usize)
-    };
     let whole = Subtree {
         keys,
         boxes,
         collapse: &collapse,
     };
-    if part >= n {
-        // One part: build straight into the output, after the root's place.
-        out.nodes.clear();
-        super::reserve_fresh(&mut out.nodes, 2 * n - 1);
-        out.nodes.push(Bvh2Node::internal(Aabb::EMPTY, 0));
-        let root = whole.build(0, n - 1, &mut out.nodes, &mut out.prim_indices, 0);
-        out.nodes[0] = node_of(&root, 0, 0);
-        timings.tree_ms = ms(t);
-        return;
-    }
-
+    let t = std::time::Instant::now();
+    let threads = rayon::current_num_threads();
+    // Parts small enough to deal out evenly, large enough that the serial top stays small and
+    // that no top node could be a leaf.
+    let part = if threads == 1 {
+        n
+    } else {
+        (n / (8 * threads)).max(1 << 12).max(max_leaf as usize)
+    };
     let mut tops = Vec::new();
     let mut parts = Vec::new();
-    let root = split_top(keys, 0, n - 1, part, &mut tops, &mut parts);
-    scratch.parts.resize_with(parts.len(), Vec::new);
-    let mut id_slices = Vec::with_capacity(parts.len());
+    let root = split_top(keys, (0, n - 1), part, &mut tops, &mut parts);
+    // A top node's pair comes after every leaf of its left subtree (split order).
+    for p in &mut parts {
+        p.tops_before = tops.iter().filter(|t| t.gamma < p.lo).count();
+    }
+
+    // Consecutive parts per group, cut where the key count passes g·n/groups.
+    let groups = threads.min(parts.len());
+    let mut cuts = vec![0];
+    for (i, p) in parts.iter().enumerate().skip(1) {
+        if p.lo * groups >= cuts.len() * n && cuts.len() < groups {
+            cuts.push(i);
+        }
+    }
+    cuts.push(parts.len());
+    let groups = cuts.len() - 1;
+    // Buffers for groups 1.. (index 0 unused: group 0 builds in place).
+    scratch.parts.resize_with(groups, Vec::new);
+    let other_bufs = &mut scratch.parts[1..];
+    let mut id_slices = Vec::with_capacity(groups);
     let mut rest = &mut out.prim_indices[..n];
-    for &(lo, hi) in &parts {
-        let (a, b) = rest.split_at_mut(hi - lo + 1);
+    for g in 0..groups {
+        let keys_in = parts[cuts[g + 1] - 1].hi + 1 - parts[cuts[g]].lo;
+        let (a, b) = rest.split_at_mut(keys_in);
         id_slices.push(a);
         rest = b;
     }
-    let mut roots: Vec<PartRoot> = scratch.parts[..parts.len()]
-        .par_iter_mut()
-        .zip(id_slices)
-        .zip(&parts)
-        .map(|((buf, ids), &(lo, hi))| {
-            buf.clear();
-            super::reserve_fresh(buf, 2 * (hi - lo + 1));
-            let root = whole.build(lo, hi, buf, ids, lo);
-            PartRoot { root, offset: 0 }
-        })
-        .collect();
-    let part_lens: Vec<usize> = scratch.parts[..parts.len()].iter().map(Vec::len).collect();
-    let mut top = Top {
-        tops: &tops,
-        parts: &parts,
-        roots: &mut roots,
-        part_lens: &part_lens,
-        slots: vec![0; tops.len()],
-        cursor: 1,
-        collapse: &collapse,
-    };
-    top.place(root);
-    let len = top.cursor as usize;
-    let top = top;
-    // Every entry is overwritten below, so an old tree's nodes only need truncating.
-    if out.nodes.len() >= len {
-        out.nodes.truncate(len);
-    } else {
-        super::reserve_fresh(&mut out.nodes, len);
-        out.nodes.resize(len, Bvh2Node::internal(Aabb::EMPTY, 0));
-    }
-    let (root_sub, _) = top.join(root, &mut out.nodes);
-    out.nodes[0] = node_of(&root_sub, 0, 0);
+    let mut id_slices = id_slices.into_iter();
+    let first_ids = id_slices.next().expect("at least one group");
+    let nodes = &mut out.nodes;
+    nodes.clear();
+    super::reserve_fresh(nodes, 2 * n);
+    // The root's place.
+    nodes.push(Bvh2Node::internal(Aabb::EMPTY, 0));
+    let (first_done, other_done) = rayon::join(
+        || build_group(&whole, &parts[..cuts[1]], nodes, first_ids, 0),
+        || {
+            other_bufs[..groups - 1]
+                .par_iter_mut()
+                .zip(id_slices.collect::<Vec<_>>())
+                .enumerate()
+                .map(|(g, (buf, ids))| {
+                    let group = &parts[cuts[g + 1]..cuts[g + 2]];
+                    buf.clear();
+                    super::reserve_fresh(buf, 2 * (group[group.len() - 1].hi + 1 - group[0].lo));
+                    build_group(&whole, group, buf, ids, group[0].lo)
+                })
+                .collect::<Vec<_>>()
+        },
+    );
     timings.tree_ms = ms(t);
 
     let t = std::time::Instant::now();
-    // Each part's buffer goes to its own stretch of the output, child indices offset.
-    let mut regions: Vec<(&mut [Bvh2Node], &Vec<Bvh2Node>, u32)> = Vec::new();
-    let mut rest = &mut out.nodes[..];
-    let mut at = 0usize;
-    let mut order: Vec<usize> = (0..parts.len()).collect();
-    order.sort_by_key(|&p| top.roots[p].offset);
-    for p in order {
-        let off = top.roots[p].offset as usize;
-        let (_, tail) = rest.split_at_mut(off - at);
-        let (region, tail) = tail.split_at_mut(part_lens[p]);
-        regions.push((region, &scratch.parts[p], off as u32));
-        rest = tail;
-        at = off + part_lens[p];
-    }
-    regions.into_par_iter().for_each(|(region, buf, off)| {
-        for (o, n) in region.iter_mut().zip(buf) {
-            *o = *n;
+    // Append the other groups, each after the room for the top pairs before its first part.
+    let mut done = first_done;
+    for (g, group_done) in other_done.into_iter().enumerate() {
+        let (prev, next) = (&parts[cuts[g + 1] - 1], &parts[cuts[g + 1]]);
+        let room = 2 * (next.tops_before - prev.tops_before);
+        nodes.resize(nodes.len() + room, Bvh2Node::internal(Aabb::EMPTY, 0));
+        let base = nodes.len();
+        let buf = &other_bufs[g];
+        nodes.par_extend(buf.par_iter().with_min_len(1 << 12).map(|n| {
+            let mut n = *n;
             if n.count == 0 {
-                o.first += off;
+                n.first += base as u32;
+            }
+            n
+        }));
+        done.extend(group_done.into_iter().map(|mut d| {
+            d.offset += base;
+            if d.root.tag & INTERNAL != 0 {
+                d.root.tag += base as u32;
+            }
+            d
+        }));
+    }
+    // What is left after the last part: room for the top pairs that come later.
+    let last = &parts[parts.len() - 1];
+    nodes.resize(
+        nodes.len() + 2 * (tops.len() - last.tops_before),
+        Bvh2Node::internal(Aabb::EMPTY, 0),
+    );
+    timings.collapse_ms = ms(t);
+
+    let t = std::time::Instant::now();
+    let top = Top {
+        tops: &tops,
+        parts: &parts,
+        done: &done,
+        collapse: &collapse,
+    };
+    let root_sub = top.join(root, nodes);
+    nodes[0] = node_of(&root_sub, 0, 0);
+    timings.tree_ms += ms(t);
+}
+
+/// The top of the tree, joined over its finished parts.
+struct Top<'a> {
+    tops: &'a [TopNode],
+    parts: &'a [Part],
+    done: &'a [PartOut],
+    collapse: &'a Collapse,
+}
+
+impl Top<'_> {
+    /// Joins the top node `c` from its children and writes its pair; returns its subtree.
+    fn join(&self, c: Child, nodes: &mut [Bvh2Node]) -> Sub {
+        self.join_at(c, nodes).0
+    }
+
+    /// [`Top::join`], also returning the subtree's first primitive and the output index just
+    /// past its last part: a top node's pair goes right there after its left subtree (split
+    /// order).
+    fn join_at(&self, c: Child, nodes: &mut [Bvh2Node]) -> (Sub, usize, usize) {
+        match c {
+            Child::Part(p) => {
+                let d = &self.done[p];
+                (d.root, self.parts[p].lo, d.offset + d.len)
+            }
+            Child::Top(t) => {
+                let node = &self.tops[t];
+                let (l, l_lo, slot) = self.join_at(node.left, nodes);
+                let (r, r_lo, end) = self.join_at(node.right, nodes);
+                debug_assert_eq!(r_lo, node.gamma + 1);
+                debug_assert!(node.hi - node.lo + 1 > self.collapse.max_leaf as usize);
+                let bounds = l.bounds.union_finite(r.bounds);
+                let cost = self.collapse.c_trav * half_area(&bounds) + l.cost + r.cost;
+                nodes[slot] = node_of(&l, l_lo, 0);
+                nodes[slot + 1] = node_of(&r, r_lo, 0);
+                let s = Sub {
+                    bounds,
+                    cost,
+                    tag: INTERNAL | slot as u32,
+                };
+                (s, node.lo, end)
             }
         }
-    });
-    timings.collapse_ms = ms(t);
+    }
 }

@@ -88,6 +88,10 @@ struct Args {
     /// Machine description for the report and file name (default: CPU model and core count).
     #[arg(long)]
     machine: Option<String>,
+    /// Appended to the report's file names, `<date>-<machine>-<suffix>.md` (for several
+    /// reports from one day and machine, e.g. `clusters`, `build`).
+    #[arg(long)]
+    suffix: Option<String>,
     /// The peer whose hits the others are checked against (default: embree-medium with the
     /// `embree` feature, else envoy-sah).
     #[arg(long)]
@@ -261,7 +265,10 @@ fn run(a: &Args) -> Result<()> {
     println!("{md}");
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let stem = format!("{}-{}", info.date, report::slug(&info.machine));
+        let mut stem = format!("{}-{}", info.date, report::machine_slug(&info.machine));
+        if let Some(suffix) = &a.suffix {
+            stem = format!("{stem}-{}", report::slug(suffix));
+        }
         let md_path = dir.join(format!("{stem}.md"));
         let csv_path = dir.join(format!("{stem}.csv"));
         std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;

@@ -663,7 +663,10 @@ pub fn build_tables_markdown(rows: &[Row]) -> String {
          come from one extra instrumented build per repetition (`build::build_lbvh_timed` on \
          the same triangle boxes and pool; medians): Morton = box check, centre bounds and \
          codes, sort = radix sort, tree = binary radix tree, bounds = bottom-up boxes, SAH and \
-         leaf collapse, collapse = emission of the flat nodes. Their sum leaves out what \
+         leaf collapse, collapse = emission of the flat nodes. With the default top-down \
+         radix tree (`LbvhTree::TopDown`) one pass makes the tree, the bounds and the \
+         collapse, all counted as tree (bounds = 0), and collapse is the copy of the other \
+         threads' parts into place (0 on one thread). Their sum leaves out what \
          `TriangleBvh::build` adds (triangle boxes, the leaf-ordered triangle copy, a wide \
          collapse in a wide layout).\n"
     );
@@ -813,7 +816,35 @@ pub fn machine_description() -> String {
     format!("{model}, {cores} cores")
 }
 
-/// A file-name-safe slug: lower-case letters and digits, runs of anything else as one `-`.
+/// A machine description as a file-name part, without trademark signs, the words "CPU" and
+/// "Processor" and the clock: `Intel(R) Xeon(R) Processor @ 2.60GHz, 2 cores` →
+/// `intel-xeon-2-cores`.
+pub fn machine_slug(machine: &str) -> String {
+    let mut m = machine.to_string();
+    for sign in ["(R)", "(r)", "(TM)", "(tm)"] {
+        m = m.replace(sign, "");
+    }
+    let words: Vec<&str> = m
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|w| !w.is_empty())
+        .collect();
+    let mut kept = Vec::new();
+    let mut i = 0;
+    while i < words.len() {
+        match words[i] {
+            "CPU" | "Processor" => {}
+            // "@ 2.60GHz": the clock says nothing that the model does not.
+            "@" => i += 1,
+            w if w.starts_with('@') => {}
+            w => kept.push(w),
+        }
+        i += 1;
+    }
+    slug(&kept.join(" "))
+}
+
+/// A string as a file-name part: lower-case ASCII letters and digits, runs of anything else
+/// turned into one `-`.
 pub fn slug(s: &str) -> String {
     let mut out = String::new();
     for c in s.chars() {
@@ -829,6 +860,19 @@ pub fn slug(s: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn machine_slugs_drop_marks_and_clock() {
+        assert_eq!(
+            machine_slug("Intel(R) Xeon(R) Processor @ 2.60GHz, 2 cores"),
+            "intel-xeon-2-cores"
+        );
+        assert_eq!(
+            machine_slug("AMD EPYC 9R14 96-Core Processor, 2 cores"),
+            "amd-epyc-9r14-96-core-2-cores"
+        );
+        assert_eq!(machine_slug("my laptop"), "my-laptop");
+    }
 
     fn hit(t: f32) -> Hit {
         Hit {

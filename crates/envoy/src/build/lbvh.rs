@@ -39,7 +39,26 @@
 //!    and one parallel copy, which also turns child split numbers into node indices. The
 //!    result is an in-order layout: each subtree's nodes are contiguous.
 //!
+//! Steps 3–5 are Karras's GPU-style construction ([`LbvhTree::Karras`]). By default
+//! ([`LbvhTree::TopDown`]) they are replaced by **one pass** over the sorted keys that makes the
+//! *same* tree, bit for bit (tested): the radix tree is the Cartesian tree of the xors of
+//! neighbouring keys, which a left-to-right scan with a stack builds with no search at all,
+//! closing nodes (bounds, cost, collapse) in post-order and writing each children pair in split
+//! order, so there is no emission step ([`top_down`]). On two or more threads the top of the
+//! tree is split serially into whole subtrees, one group of them per thread.
+//!
 //! Every phase is deterministic, so one thread and many give the same tree.
+//!
+//! ## Measured: top-down against Karras (1M-triangle sphere, 2-core Xeon, `build_phases`)
+//!
+//! Tree from boxes, medians of 9, warm buffers, the two paths run one after the other on a
+//! quiet machine: Karras 88.1 ms on one thread (tree 24.6 + bottom-up 29.6 + emission 9.6)
+//! and 44.9 ms on two; top-down 45.0 ms (its one pass 21.2) and 25.4 ms (pass 11.0, copy of
+//! the second thread's parts 1.8). Morton keys (13 ms) and sort (12 ms) are common to both.
+//! Tried on the way: a recursive top-down build with a binary search per split (30.4 ms for
+//! its pass, branch-free search 29.2) before the scan (22.4); copying every part into place
+//! (2.9 ms on two threads) before group 0 was built in place (1.8); prefetching the output
+//! for writing (22.1 → 21.2); a longer box prefetch distance (32, 64): no difference.
 //!
 //! ## Measured (1M-triangle sphere, 2-core EPYC, `--example build_phases`, medians)
 //!

@@ -308,9 +308,6 @@ fn build_lbvh(
         return LbvhTimings::default();
     }
     let bounds_ms = t.elapsed().as_secs_f64() * 1e3;
-    if std::env::var_os("ENVOY_DBG").is_some() {
-        eprintln!("bounds {bounds_ms:.2}");
-    }
     let mut timings = lbvh::build_into(boxes, ids, &sums, options, &mut scratch.lbvh, out);
     timings.morton_ms += bounds_ms;
     timings

@@ -19,10 +19,18 @@
 //! primitives. The binary tree's own leaves can only be kept whole; a leaf too large for one
 //! wide leaf (more than [`ChildRef::MAX_LEAF_PACKS`] packs) becomes a small subtree of wide
 //! nodes whose slots share the leaf's box.
+//!
+//! The table is filled by a post-order recursion whose top levels run the two children as
+//! parallel tasks; only the split decisions (8 bytes per node) are stored, the costs travel up
+//! the recursion. Its `k`-loop selects instead of branching. Measured on the 1M-triangle
+//! sphere (LBVH tree, whole warm `TriangleBvh::rebuild` into BVH8, 2-core Xeon): serial DP
+//! with a 48-byte table entry per node 237 / 255 ms on 1 / 2 threads, parallel with split
+//! bytes only 197 / 130 ms, branch-free `k`-loop 176 / 116 ms (the binary tree alone: 80 / 44).
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
 use envoy_math::Aabb;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// The constants of the collapse's cost model and its leaf-size limit.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -60,17 +68,17 @@ pub enum CollapseError {
     TooLarge(usize),
 }
 
-/// Per binary node: the DP table.
-#[derive(Clone, Copy)]
-struct Entry<const W: usize> {
-    /// `cost[i − 1]` = cost(n, i).
-    cost: [f32; W],
-    /// `split[0]`: 0 when `n` is best a leaf, else `k`, the slots its left child gets when it
-    /// is a wide node. `split[i − 1]` for `i ≥ 2`: 0 when `i − 1` slots do as well, else the `k`
-    /// of the best `dist(n, i)`.
-    split: [u8; W],
-    /// Primitives below `n`.
-    prims: u32,
+/// The DP's answer for one binary node: `split[i − 1]` for `i` slots, packed into one `u64`
+/// (little-endian bytes; `W` ≤ 8). `split[0]`: 0 when the node is best a leaf, else `k`, the
+/// slots its left child gets when it is a wide node. `split[i − 1]` for `i ≥ 2`: 0 when
+/// `i − 1` slots do as well, else the `k` of the best `dist(n, i)`. Atomic (relaxed loads and
+/// stores are plain moves) so that subtrees fill the table in parallel.
+type Splits = AtomicU64;
+
+/// The split bytes of a table entry.
+#[inline(always)]
+fn splits(s: &Splits) -> [u8; 8] {
+    s.load(Ordering::Relaxed).to_le_bytes()
 }
 
 /// Collapses `bvh` into a `W`-wide tree whose leaves hold packs of `options.pack_width`
@@ -115,7 +123,7 @@ pub fn collapse<const W: usize>(
         walk: Vec::new(),
     };
     let root = &bvh.nodes[0];
-    if table[0].split[0] == 0 {
+    if splits(&table[0])[0] == 0 {
         // The whole tree is one leaf: a root node with one slot.
         emit.out.nodes.push(WideNode::EMPTY);
         let leaf = emit.leaf(0);
@@ -126,87 +134,107 @@ pub fn collapse<const W: usize>(
     Ok(out)
 }
 
-/// Fills the DP table bottom-up (children before parents, by an explicit post-order walk: the
-/// binary layout does not promise that children follow their parent).
-fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Entry<W>> {
+/// Fills the DP table bottom-up, subtrees in parallel near the root (the binary layout does
+/// not promise where a subtree's nodes are, so each node's entry is stored by its own task).
+fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Splits> {
     let p = o.pack_width.max(1) as u32;
-    let max_leaf_prims = o.max_leaf_packs.clamp(1, ChildRef::MAX_LEAF_PACKS) * p;
-    let mut table = vec![
-        Entry {
-            cost: [0.0; W],
-            split: [0; W],
-            prims: 0,
-        };
-        bvh.nodes.len()
-    ];
-    let mut stack = vec![(0u32, false)];
-    while let Some((i, children_done)) = stack.pop() {
-        let n: &Bvh2Node = &bvh.nodes[i as usize];
+    let table: Vec<Splits> = (0..bvh.nodes.len()).map(|_| AtomicU64::new(0)).collect();
+    let solver = Solver::<W> {
+        nodes: &bvh.nodes,
+        o,
+        p,
+        max_leaf_prims: o.max_leaf_packs.clamp(1, ChildRef::MAX_LEAF_PACKS) * p,
+        table: &table,
+    };
+    solver.node(0, 0);
+    table
+}
+
+/// Subtrees this many levels below the root (and above) solve their two children as parallel
+/// tasks: up to 2^12 tasks, plenty for any core count, each cheap to spawn.
+const PARALLEL_DEPTH: u32 = 12;
+
+/// The DP over one tree.
+struct Solver<'a, const W: usize> {
+    nodes: &'a [Bvh2Node],
+    o: &'a CollapseOptions,
+    p: u32,
+    max_leaf_prims: u32,
+    table: &'a [Splits],
+}
+
+impl<const W: usize> Solver<'_, W> {
+    /// Solves the subtree of binary node `i` (at `depth`), storing its entries; returns
+    /// `cost(i, 1..=W)` and the primitives below `i`.
+    fn node(&self, i: u32, depth: u32) -> ([f32; W], u32) {
+        let n = &self.nodes[i as usize];
+        let o = self.o;
         let area = n.bounds.half_area();
         if n.is_leaf() {
-            let packs = n.count.div_ceil(p);
-            table[i as usize] = Entry {
-                cost: [area * o.pack_cost * packs as f32; W],
-                split: [0; W],
-                prims: n.count,
-            };
-            continue;
+            let packs = n.count.div_ceil(self.p);
+            // Its entry stays 0: a leaf.
+            return ([area * o.pack_cost * packs as f32; W], n.count);
         }
-        if !children_done {
-            stack.push((i, true));
-            stack.push((n.first, false));
-            stack.push((n.first + 1, false));
-            continue;
-        }
-        let (l, r) = (&table[n.first as usize], &table[n.first as usize + 1]);
-        let prims = l.prims + r.prims;
+        let ((l, l_prims), (r, r_prims)) = if depth < PARALLEL_DEPTH {
+            rayon::join(
+                || self.node(n.first, depth + 1),
+                || self.node(n.first + 1, depth + 1),
+            )
+        } else {
+            (
+                self.node(n.first, depth + 1),
+                self.node(n.first + 1, depth + 1),
+            )
+        };
+        let prims = l_prims + r_prims;
         // dist(n, j) for j = 2..=W.
         let mut dist = [f32::INFINITY; W];
         let mut dist_k = [0u8; W];
+        // Selects rather than branches: which `k` wins is data, and a branch on it was
+        // mispredicted often enough to make this the collapse's slowest loop.
         for j in 2..=W {
+            let (mut best, mut best_k) = (f32::INFINITY, 0u8);
             for k in 1..j {
-                let c = l.cost[k - 1] + r.cost[j - k - 1];
-                if c < dist[j - 1] {
-                    dist[j - 1] = c;
-                    dist_k[j - 1] = k as u8;
-                }
+                let c = l[k - 1] + r[j - k - 1];
+                let better = c < best;
+                best = if better { c } else { best };
+                best_k = if better { k as u8 } else { best_k };
             }
+            dist[j - 1] = best;
+            dist_k[j - 1] = best_k;
         }
-        let mut e = Entry {
-            cost: [0.0; W],
-            split: [0; W],
-            prims,
-        };
+        let mut cost = [0.0; W];
+        let mut split = [0u8; 8];
         let internal = area * o.node_cost + dist[W - 1];
-        let leaf = if prims <= max_leaf_prims {
-            area * o.pack_cost * prims.div_ceil(p) as f32
+        let leaf = if prims <= self.max_leaf_prims {
+            area * o.pack_cost * prims.div_ceil(self.p) as f32
         } else {
             f32::INFINITY
         };
         if leaf <= internal {
-            e.cost[0] = leaf;
+            cost[0] = leaf;
         } else {
-            e.cost[0] = internal;
-            e.split[0] = dist_k[W - 1];
+            cost[0] = internal;
+            split[0] = dist_k[W - 1];
         }
         for i in 2..=W {
-            if dist[i - 1] < e.cost[i - 2] {
-                e.cost[i - 1] = dist[i - 1];
-                e.split[i - 1] = dist_k[i - 1];
+            if dist[i - 1] < cost[i - 2] {
+                cost[i - 1] = dist[i - 1];
+                split[i - 1] = dist_k[i - 1];
             } else {
-                e.cost[i - 1] = e.cost[i - 2];
+                cost[i - 1] = cost[i - 2];
             }
         }
-        table[i as usize] = e;
+        self.table[i as usize].store(u64::from_le_bytes(split), Ordering::Relaxed);
+        (cost, prims)
     }
-    table
 }
 
 /// Writes the wide tree chosen by the table, nodes in depth-first pre-order so a subtree's
 /// nodes and packs are contiguous.
 struct Emitter<'a, const W: usize> {
     bvh: &'a Bvh2,
-    table: &'a [Entry<W>],
+    table: &'a [Splits],
     p: usize,
     out: &'a mut WideBvh<W>,
     /// Scratch: the primitives of the leaf being emitted.
@@ -219,7 +247,7 @@ impl<const W: usize> Emitter<'_, W> {
     /// Emits binary node `n` as a wide node (its table says internal); returns its index.
     fn internal(&mut self, n: u32) -> u32 {
         let node = &self.bvh.nodes[n as usize];
-        let k = self.table[n as usize].split[0] as usize;
+        let k = splits(&self.table[n as usize])[0] as usize;
         // At most W slots; an array, since this runs once per wide node.
         let (mut slots, mut used) = ([0u32; W], 0);
         self.gather(node.first, k, &mut slots, &mut used);
@@ -228,7 +256,7 @@ impl<const W: usize> Emitter<'_, W> {
         self.out.nodes.push(WideNode::EMPTY);
         for (s, &c) in slots[..used].iter().enumerate() {
             let child = &self.bvh.nodes[c as usize];
-            let r = if self.table[c as usize].split[0] == 0 {
+            let r = if splits(&self.table[c as usize])[0] == 0 {
                 self.leaf(c)
             } else {
                 ChildRef::node(self.internal(c))
@@ -241,15 +269,15 @@ impl<const W: usize> Emitter<'_, W> {
     /// The binary nodes that fill `m` slots for subtree `n`, per the table.
     /// Appended to `slots[..*used]`.
     fn gather(&self, n: u32, mut m: usize, slots: &mut [u32; W], used: &mut usize) {
-        let e = &self.table[n as usize];
-        while m > 1 && e.split[m - 1] == 0 {
+        let split = splits(&self.table[n as usize]);
+        while m > 1 && split[m - 1] == 0 {
             m -= 1;
         }
         if m == 1 {
             slots[*used] = n;
             *used += 1;
         } else {
-            let k = e.split[m - 1] as usize;
+            let k = split[m - 1] as usize;
             let first = self.bvh.nodes[n as usize].first;
             self.gather(first, k, slots, used);
             self.gather(first + 1, m - k, slots, used);
@@ -350,6 +378,25 @@ mod tests {
             wide.validate(Some(boxes)).unwrap();
         }
         assert_eq!(ids.len(), hittable);
+    }
+
+    #[test]
+    fn one_and_two_threads_collapse_alike() {
+        // The DP runs subtrees as parallel tasks near the root; the tree must not depend on it.
+        let boxes = random_boxes(60_000, 5);
+        let bvh = build_bvh2(&boxes, &BuildOptions::with_builder(Builder::Binned));
+        let co = CollapseOptions::for_pack_width(4);
+        let run = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| collapse::<8>(&bvh, &co).unwrap())
+        };
+        let (a, b) = (run(1), run(2));
+        assert_eq!(a.nodes, b.nodes);
+        assert_eq!(a.pack_prims, b.pack_prims);
+        a.validate(Some(&boxes)).unwrap();
     }
 
     #[test]

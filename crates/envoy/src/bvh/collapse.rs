@@ -26,6 +26,9 @@
 //! sphere (LBVH tree, whole warm `TriangleBvh::rebuild` into BVH8, 2-core Xeon): serial DP
 //! with a 48-byte table entry per node 237 / 255 ms on 1 / 2 threads, parallel with split
 //! bytes only 197 / 130 ms, branch-free `k`-loop 176 / 116 ms (the binary tree alone: 80 / 44).
+//! Bounding `k` by the children's leaf counts (most nodes are near the leaves) did not change
+//! the time: the walk is bound by loading the binary nodes, so it prefetches the
+//! grandchildren (DP 50 → 43 ms on one thread). The emission is serial (about 35 ms here).
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
@@ -164,18 +167,30 @@ struct Solver<'a, const W: usize> {
 }
 
 impl<const W: usize> Solver<'_, W> {
-    /// Solves the subtree of binary node `i` (at `depth`), storing its entries; returns
-    /// `cost(i, 1..=W)` and the primitives below `i`.
-    fn node(&self, i: u32, depth: u32) -> ([f32; W], u32) {
+    /// Solves the subtree of binary node `i` (at `depth`), storing its entries.
+    fn node(&self, i: u32, depth: u32) -> Solved<W> {
         let n = &self.nodes[i as usize];
         let o = self.o;
         let area = n.bounds.half_area();
         if n.is_leaf() {
             let packs = n.count.div_ceil(self.p);
             // Its entry stays 0: a leaf.
-            return ([area * o.pack_cost * packs as f32; W], n.count);
+            return Solved {
+                cost: [area * o.pack_cost * packs as f32; W],
+                prims: n.count,
+                leaves: 1,
+            };
         }
-        let ((l, l_prims), (r, r_prims)) = if depth < PARALLEL_DEPTH {
+        // The children (one line) are wanted now; ask for the grandchildren's lines too, which
+        // arrive while the left subtree is solved (the walk is latency-bound otherwise).
+        for c in &self.nodes[n.first as usize..n.first as usize + 2] {
+            if !c.is_leaf()
+                && let Some(g) = self.nodes.get(c.first as usize)
+            {
+                envoy_math::prefetch(g);
+            }
+        }
+        let (ls, rs) = if depth < PARALLEL_DEPTH {
             rayon::join(
                 || self.node(n.first, depth + 1),
                 || self.node(n.first + 1, depth + 1),
@@ -186,15 +201,22 @@ impl<const W: usize> Solver<'_, W> {
                 self.node(n.first + 1, depth + 1),
             )
         };
-        let prims = l_prims + r_prims;
-        // dist(n, j) for j = 2..=W.
+        let (l, r) = (&ls.cost, &rs.cost);
+        let prims = ls.prims + rs.prims;
+        // dist(n, j) for j = 2..=W. A subtree with `L` binary leaves is covered by at most `L`
+        // subtrees, so its costs stay flat from `L` slots on: `k` need not exceed the left
+        // child's leaves nor `j − k` the right's, and from `j = L_l + L_r` on `dist` is that
+        // of `L_l + L_r` (which no longer lowers `cost`). Near the leaves, where most nodes
+        // are, this is one or a few terms instead of 28.
+        let (ll, lr) = (ls.leaves as usize, rs.leaves as usize);
+        let top = (ll + lr).min(W);
         let mut dist = [f32::INFINITY; W];
         let mut dist_k = [0u8; W];
         // Selects rather than branches: which `k` wins is data, and a branch on it was
         // mispredicted often enough to make this the collapse's slowest loop.
-        for j in 2..=W {
+        for j in 2..=top {
             let (mut best, mut best_k) = (f32::INFINITY, 0u8);
-            for k in 1..j {
+            for k in j.saturating_sub(lr).max(1)..=(j - 1).min(ll) {
                 let c = l[k - 1] + r[j - k - 1];
                 let better = c < best;
                 best = if better { c } else { best };
@@ -202,6 +224,9 @@ impl<const W: usize> Solver<'_, W> {
             }
             dist[j - 1] = best;
             dist_k[j - 1] = best_k;
+        }
+        for j in top + 1..=W {
+            (dist[j - 1], dist_k[j - 1]) = (dist[top - 1], dist_k[top - 1]);
         }
         let mut cost = [0.0; W];
         let mut split = [0u8; 8];
@@ -226,8 +251,22 @@ impl<const W: usize> Solver<'_, W> {
             }
         }
         self.table[i as usize].store(u64::from_le_bytes(split), Ordering::Relaxed);
-        (cost, prims)
+        Solved {
+            cost,
+            prims,
+            leaves: (ll + lr).min(W) as u32,
+        }
     }
+}
+
+/// A solved subtree, as its parent needs it.
+struct Solved<const W: usize> {
+    /// `cost(n, 1..=W)`.
+    cost: [f32; W],
+    /// Primitives below it.
+    prims: u32,
+    /// Its binary leaves, counted up to `W` (more slots than leaves never help).
+    leaves: u32,
 }
 
 /// Writes the wide tree chosen by the table, nodes in depth-first pre-order so a subtree's

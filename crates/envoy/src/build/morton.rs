@@ -109,22 +109,13 @@ pub fn centre_sum_bounds_if_all_valid(boxes: &[Aabb]) -> Option<Aabb> {
     boxes
         .par_chunks(1 << 14)
         .map(|c| {
-            // Branch-free, per axis: `min ≤ max`, `min > −∞` and `max < +∞` together say the
-            // box is valid and finite (NaN fails every comparison), and the plain
-            // compare-and-select min/max compile to single instructions (measured: this pass
-            // 4.7 → 2.6 ms for 10^6 boxes on one thread, against 2.2 ms for only reading them).
-            let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+            let mut b = Aabb::EMPTY;
             let mut ok = true;
             for x in c {
-                let (mn, mx) = (x.min.to_array(), x.max.to_array());
-                for a in 0..3 {
-                    ok &= (mn[a] <= mx[a]) & (mn[a] > f32::NEG_INFINITY) & (mx[a] < f32::INFINITY);
-                    let s = mn[a] + mx[a];
-                    lo[a] = if s < lo[a] { s } else { lo[a] };
-                    hi[a] = if s > hi[a] { s } else { hi[a] };
-                }
+                ok &= x.is_valid() && x.is_finite();
+                b = b.grow_point_finite(x.min + x.max);
             }
-            ok.then(|| Aabb::new(Vec3::from_array(lo), Vec3::from_array(hi)))
+            ok.then_some(b)
         })
         .reduce(|| Some(Aabb::EMPTY), |a, b| Some(a?.union_finite(b?)))
 }

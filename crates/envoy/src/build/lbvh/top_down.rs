@@ -87,12 +87,11 @@ fn split<K: LbvhKey>(keys: &[K], lo: usize, hi: usize) -> usize {
     a
 }
 
-/// The node that stands for finished subtree `s` over primitives from `lo`; `base` is added to
-/// an internal node's child index.
+/// The node that stands for finished subtree `s` over primitives from `lo`.
 #[inline(always)]
-fn node_of(s: &Sub, lo: usize, base: u32) -> Bvh2Node {
+fn node_of(s: &Sub, lo: usize) -> Bvh2Node {
     if s.tag & INTERNAL != 0 {
-        Bvh2Node::internal(s.bounds, (s.tag & !INTERNAL) + base)
+        Bvh2Node::internal(s.bounds, s.tag & !INTERNAL)
     } else {
         Bvh2Node::leaf(s.bounds, lo as u32, s.tag)
     }
@@ -182,8 +181,8 @@ impl<K: LbvhKey> Subtree<'_, K> {
                         tag: count,
                     };
                 } else {
-                    out[top.slot] = node_of(&top.left, top.lo, 0);
-                    out[top.slot + 1] = node_of(&cur, cur_lo, 0);
+                    out[top.slot] = node_of(&top.left, top.lo);
+                    out[top.slot + 1] = node_of(&cur, cur_lo);
                     cur = Sub {
                         bounds,
                         cost: split_cost,
@@ -441,7 +440,7 @@ pub(super) fn build<K: LbvhKey>(
         collapse: &collapse,
     };
     let root_sub = top.join(root, nodes);
-    nodes[0] = node_of(&root_sub, 0, 0);
+    nodes[0] = node_of(&root_sub, 0);
     timings.tree_ms += ms(t);
 }
 
@@ -476,8 +475,8 @@ impl Top<'_> {
                 debug_assert!(node.hi - node.lo + 1 > self.collapse.max_leaf as usize);
                 let bounds = l.bounds.union_finite(r.bounds);
                 let cost = self.collapse.c_trav * half_area(&bounds) + l.cost + r.cost;
-                nodes[slot] = node_of(&l, l_lo, 0);
-                nodes[slot + 1] = node_of(&r, r_lo, 0);
+                nodes[slot] = node_of(&l, l_lo);
+                nodes[slot + 1] = node_of(&r, r_lo);
                 let s = Sub {
                     bounds,
                     cost,

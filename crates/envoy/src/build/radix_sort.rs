@@ -20,7 +20,10 @@
 //!   their digits before each pass after the first (with one part, the first counts serve all).
 //!
 //! Measured on the 1M sphere's 30-bit keys (2-core EPYC, medians of 11, interleaved): LSD
-//! 9.1 / 8.1 ms on 1 / 2 threads, MSD first 8.2 / 4.6 ms. Against `rayon`'s
+//! 9.1 / 8.1 ms on 1 / 2 threads, MSD first 8.2 / 4.6 ms. On a slower 2-core EPYC (Zen 1,
+//! 2.0 GHz) the same sort took 27.7 ms on one thread, bound by the chains of increments through
+//! memory that each pass is (see `local_lsd`); running two independent chains per loop took it
+//! to 21.7 ms (random packed keys: 31 → 23.5 ms; `--example sort_compare`). Against `rayon`'s
 //! `par_sort_unstable` on 10^6 packed random 30-bit keys, see `--example sort_compare` (numbers
 //! in the LBVH module documentation).
 
@@ -32,6 +35,8 @@ use rayon::prelude::*;
 /// Measured on the LBVH's 10^6 sphere keys, one thread, 2-core EPYC, medians of 11 interleaved:
 /// 8 bits 11.8 ms, 10 bits 9.4 ms, 11 bits 10.6 ms.
 pub const DIGIT_BITS: u32 = 10;
+/// Bits per digit inside one MSD bucket (see `local_lsd`).
+const LOCAL_BITS: u32 = 10;
 /// Fewest keys per part: below this, splitting the work costs more than it saves.
 const MIN_PART: usize = 1 << 15;
 
@@ -180,13 +185,17 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
             ts.push(a);
             trest = b;
         }
-        let end_in_keys = lower.len() % 2 == 1;
         ks.into_par_iter()
             .zip(ts.into_par_iter())
-            .for_each(|(k, t)| local_lsd::<K, B>(t, k, &lower, end_in_keys, lo_bit, shifts[top]));
-        if !end_in_keys {
-            std::mem::swap(keys, tmp);
-        }
+            .for_each_init(Vec::new, |counts, (k, t)| {
+                local_lsd::<K, LOCAL_BITS, { 1 << LOCAL_BITS }>(
+                    t,
+                    k,
+                    true,
+                    (lo_bit, shifts[top]),
+                    counts,
+                )
+            });
         return;
     }
     // Plain LSD: one pass per digit over the whole array (a digit held by one bucket was
@@ -210,16 +219,21 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
     }
 }
 
-/// Sorts one bucket, `src`, by the digits at `shifts` (low first), ping-ponging with `dst`; the
-/// result ends in `dst` when `end_in_dst`, else in `src`. `lo .. hi` are the bits still to sort
-/// by (for the small-bucket shortcut).
-fn local_lsd<K: RadixKey, const B: usize>(
+/// Sorts one bucket, `src`, by its bits `lo .. hi` in digits of `LD` bits (`LB` = 2^`LD`
+/// buckets), low digit first, ping-ponging with `dst`; the result ends in `dst` when
+/// `end_in_dst`, else in `src`. `counts` is scratch memory for the digit counts.
+///
+/// A radix pass is a chain of increments through memory (`count[d] += 1`, `next[d] += 1`), and
+/// keys close together in a bucket often share a digit. The loops below therefore run two
+/// independent chains side by side: the counts of even and odd keys go to two tables, and the
+/// scatter takes the bucket's first half forwards (writing each digit's range from its start)
+/// and its second half backwards (writing from the range's end), which keeps the sort stable.
+fn local_lsd<K: RadixKey, const LD: u32, const LB: usize>(
     src: &mut [K],
     dst: &mut [K],
-    shifts: &[u32],
     end_in_dst: bool,
-    lo: u32,
-    hi: u32,
+    (lo, hi): (u32, u32),
+    counts: &mut Vec<[u32; LB]>,
 ) {
     if src.len() <= 16 {
         // Insertion sort (stable) by the bits still unsorted.
@@ -232,24 +246,62 @@ fn local_lsd<K: RadixKey, const B: usize>(
         out.sort_by_key(|k| k.bits(lo, hi));
         return;
     }
+    let shifts: Vec<u32> = (lo..hi).step_by(LD as usize).collect();
+    // A digit's counts do not depend on the keys' order, so one read counts every digit.
+    let digits = shifts.len();
+    counts.clear();
+    counts.resize(2 * digits, [0; LB]);
+    let (even, odd) = counts.split_at_mut(digits);
+    let mut pairs = src.chunks_exact(2);
+    for p in &mut pairs {
+        for ((e, o), &s) in even.iter_mut().zip(odd.iter_mut()).zip(&shifts) {
+            e[p[0].digit(s, LB - 1)] += 1;
+            o[p[1].digit(s, LB - 1)] += 1;
+        }
+    }
+    for &k in pairs.remainder() {
+        for (e, &s) in even.iter_mut().zip(&shifts) {
+            e[k.digit(s, LB - 1)] += 1;
+        }
+    }
+    let n = src.len();
+    let half = n / 2;
     let (mut a, mut b) = (src, dst);
-    for &shift in shifts {
-        let mut count = [0u32; B];
-        for &k in a.iter() {
-            count[k.digit(shift, B - 1)] += 1;
-        }
-        let mut next = [0u32; B];
+    let mut in_dst = false;
+    for (d, &shift) in shifts.iter().enumerate() {
+        // head[v]: the next slot of digit v from the front; tail[v]: one past the next slot
+        // from the back.
+        let (mut head, mut tail) = ([0u32; LB], [0u32; LB]);
         let mut sum = 0;
-        for (n, c) in next.iter_mut().zip(count) {
-            *n = sum;
-            sum += c;
+        for v in 0..LB {
+            head[v] = sum;
+            sum += even[d][v] + odd[d][v];
+            tail[v] = sum;
         }
-        for &k in a.iter() {
-            let d = k.digit(shift, B - 1);
-            b[next[d] as usize] = k;
-            next[d] += 1;
+        if (0..LB).any(|v| tail[v] - head[v] == n as u32) {
+            continue; // one digit value holds every key: nothing moves
+        }
+        for i in 0..half {
+            let front = a[i];
+            let back = a[n - 1 - i];
+            let v = front.digit(shift, LB - 1);
+            b[head[v] as usize] = front;
+            head[v] += 1;
+            let w = back.digit(shift, LB - 1);
+            tail[w] -= 1;
+            b[tail[w] as usize] = back;
+        }
+        if n % 2 == 1 {
+            // The middle key follows the first half and precedes the second.
+            let mid = a[half];
+            let v = mid.digit(shift, LB - 1);
+            b[head[v] as usize] = mid;
         }
         std::mem::swap(&mut a, &mut b);
+        in_dst = !in_dst;
+    }
+    if in_dst != end_in_dst {
+        b.copy_from_slice(a);
     }
 }
 
@@ -262,27 +314,46 @@ fn scatter<K: RadixKey, const B: usize>(
     part_len: usize,
     shift: u32,
 ) {
-    // offsets[p][d]: where part p writes its first key with digit d.
-    let mut offsets = vec![[0usize; B]; hist.len()];
+    // heads[p][d]: where part p writes its first key with digit d; tails[p][d]: one past its
+    // last. Each part runs two chains, as `local_lsd` does: its first half forwards from the
+    // heads, its second half backwards from the tails.
+    let mut heads = vec![[0usize; B]; hist.len()];
+    let mut tails = vec![[0usize; B]; hist.len()];
     let mut start = 0;
     for d in 0..B {
         for (p, h) in hist.iter().enumerate() {
-            offsets[p][d] = start;
+            heads[p][d] = start;
             start += h[d] as usize;
+            tails[p][d] = start;
         }
     }
     let writer = DisjointWriter::new(out);
     keys.par_chunks(part_len)
-        .zip(offsets.into_par_iter())
-        .for_each(|(ks, mut next)| {
-            for &k in ks {
-                let d = k.digit(shift, B - 1);
-                let at = next[d];
-                next[d] += 1;
-                // SAFETY: `at` lies in the range the prefix sum gave to this part's keys with
-                // digit `d`; ranges of different (part, digit) are disjoint and each is filled
-                // once.
-                unsafe { writer.write(at, k) };
+        .zip(heads.into_par_iter().zip(tails.into_par_iter()))
+        .for_each(|(ks, (mut head, mut tail))| {
+            let n = ks.len();
+            for i in 0..n / 2 {
+                let (front, back) = (ks[i], ks[n - 1 - i]);
+                let v = front.digit(shift, B - 1);
+                let at = head[v];
+                head[v] += 1;
+                let w = back.digit(shift, B - 1);
+                tail[w] -= 1;
+                let back_at = tail[w];
+                // SAFETY: `at` and `back_at` lie in the range the prefix sum gave to this
+                // part's keys with digit `v` (resp. `w`); ranges of different (part, digit) are
+                // disjoint, and within one the front chain fills it upwards and the back chain
+                // downwards, together exactly once.
+                unsafe {
+                    writer.write(at, front);
+                    writer.write(back_at, back);
+                }
+            }
+            if n % 2 == 1 {
+                let mid = ks[n / 2];
+                let at = head[mid.digit(shift, B - 1)];
+                // SAFETY: as above; the middle key takes the one slot left between the chains.
+                unsafe { writer.write(at, mid) };
             }
         });
 }
@@ -409,6 +480,23 @@ mod tests {
                 .collect(),
             30,
         );
+    }
+
+    #[test]
+    fn sorts_buckets_whose_lower_digits_do_not_vary() {
+        // Every MSD bucket sees one of its lower digits constant (that pass is skipped, so
+        // the bucket's result must be copied to the other buffer); odd lengths leave a middle
+        // key between the scatter's two chains.
+        let mut rng = Pcg32::new(21);
+        for (n, constant_shift) in [(100_001, 10), (99_999, 0), (65_537, 20)] {
+            let keys = (0..n)
+                .map(|_| {
+                    let k = (rng.next_u32() & 0x3fff_ffff) as u64;
+                    (k & !(0x3ff << constant_shift)) | (7 << constant_shift)
+                })
+                .collect();
+            check(keys, 30);
+        }
     }
 
     #[test]

@@ -29,6 +29,10 @@
 //! Bounding `k` by the children's leaf counts (most nodes are near the leaves) did not change
 //! the time: the walk is bound by loading the binary nodes, so it prefetches the
 //! grandchildren (DP 50 → 43 ms on one thread). The emission is serial (about 35 ms here).
+//! On a 2-core Zen 1 EPYC the DP cost the same per node on a 50K-triangle tree (in cache) as
+//! on the 1M one: it was bound by instructions, not memory. Its minimums are now integer
+//! `min`s over cost bits that carry the winning `k` (see `Solver::node`), with no branch on
+//! the data at all: DP 57 → 39 ms on one thread, whole rebuild into BVH8 227 → 212 ms.
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
@@ -203,52 +207,40 @@ impl<const W: usize> Solver<'_, W> {
         };
         let (l, r) = (&ls.cost, &rs.cost);
         let prims = ls.prims + rs.prims;
-        // dist(n, j) for j = 2..=W. A subtree with `L` binary leaves is covered by at most `L`
-        // subtrees, so its costs stay flat from `L` slots on: `k` need not exceed the left
-        // child's leaves nor `j − k` the right's, and from `j = L_l + L_r` on `dist` is that
-        // of `L_l + L_r` (which no longer lowers `cost`). Near the leaves, where most nodes
-        // are, this is one or a few terms instead of 28.
+        // dist(n, j) for j = 2..=W, all 28 terms (for W = 8) in fixed loops with no branch
+        // on the data. Costs are positive, so their bit patterns order as integers; each
+        // term carries its `k` in the 3 low mantissa bits (a relative change below 2^-20) and
+        // one integer `min` keeps both the best cost and its `k` (the smaller `k` on a tie).
+        // A child's costs stay flat beyond its leaf count, so terms past it only tie.
         let (ll, lr) = (ls.leaves as usize, rs.leaves as usize);
-        let top = (ll + lr).min(W);
-        let mut dist = [f32::INFINITY; W];
-        let mut dist_k = [0u8; W];
-        // Selects rather than branches: which `k` wins is data, and a branch on it was
-        // mispredicted often enough to make this the collapse's slowest loop.
-        for j in 2..=top {
-            let (mut best, mut best_k) = (f32::INFINITY, 0u8);
-            for k in j.saturating_sub(lr).max(1)..=(j - 1).min(ll) {
-                let c = l[k - 1] + r[j - k - 1];
-                let better = c < best;
-                best = if better { c } else { best };
-                best_k = if better { k as u8 } else { best_k };
+        let mut best = [u32::MAX; W];
+        for k in 1..W {
+            let lk = l[k - 1];
+            for j in k..W {
+                // `j + 1` slots: `k` for the left child, `j + 1 − k` for the right.
+                let c = ((lk + r[j - k]).to_bits() & !7) | k as u32;
+                best[j] = best[j].min(c);
             }
-            dist[j - 1] = best;
-            dist_k[j - 1] = best_k;
         }
-        for j in top + 1..=W {
-            (dist[j - 1], dist_k[j - 1]) = (dist[top - 1], dist_k[top - 1]);
-        }
-        let mut cost = [0.0; W];
-        let mut split = [0u8; 8];
-        let internal = area * o.node_cost + dist[W - 1];
         let leaf = if prims <= self.max_leaf_prims {
             area * o.pack_cost * prims.div_ceil(self.p) as f32
         } else {
             f32::INFINITY
         };
-        if leaf <= internal {
-            cost[0] = leaf;
-        } else {
-            cost[0] = internal;
-            split[0] = dist_k[W - 1];
+        // cost(n, 1): a leaf (its `k` is 0, so it wins a tie) or a wide node over the best
+        // cover with W slots; cost(n, i ≥ 2): the best with fewer slots (its `k` cleared to 0:
+        // "fewer slots do as well", which also wins a tie) or dist(n, i). The same integer
+        // `min`s, so the whole step has no branch on the data.
+        let internal = area * o.node_cost + f32::from_bits(best[W - 1] & !7);
+        let mut enc = [0u32; W];
+        enc[0] = (leaf.to_bits() & !7).min((internal.to_bits() & !7) | (best[W - 1] & 7));
+        for i in 1..W {
+            enc[i] = (enc[i - 1] & !7).min(best[i]);
         }
-        for i in 2..=W {
-            if dist[i - 1] < cost[i - 2] {
-                cost[i - 1] = dist[i - 1];
-                split[i - 1] = dist_k[i - 1];
-            } else {
-                cost[i - 1] = cost[i - 2];
-            }
+        let cost: [f32; W] = std::array::from_fn(|i| f32::from_bits(enc[i] & !7));
+        let mut split = [0u8; 8];
+        for (s, e) in split.iter_mut().zip(enc) {
+            *s = (e & 7) as u8;
         }
         self.table[i as usize].store(u64::from_le_bytes(split), Ordering::Relaxed);
         Solved {
@@ -471,6 +463,99 @@ mod tests {
         let co = CollapseOptions::for_pack_width(4);
         check::<8>(&boxes, &opts, &co);
         check::<4>(&boxes, &opts, &co);
+    }
+
+    /// The textbook recurrence of the module docs, in f64 with branches: `cost(n, 1..=W)`.
+    fn reference_costs<const W: usize>(bvh: &Bvh2, n: usize, o: &CollapseOptions) -> Vec<f64> {
+        let node = &bvh.nodes[n];
+        let area = node.bounds.half_area() as f64;
+        let p = o.pack_width as u32;
+        let packs = |prims: u32| prims.div_ceil(p) as f64;
+        fn prims(bvh: &Bvh2, n: usize) -> u32 {
+            let node = &bvh.nodes[n];
+            if node.is_leaf() {
+                node.count
+            } else {
+                prims(bvh, node.first as usize) + prims(bvh, node.first as usize + 1)
+            }
+        }
+        if node.is_leaf() {
+            return vec![area * o.pack_cost as f64 * packs(node.count); W];
+        }
+        let l = reference_costs::<W>(bvh, node.first as usize, o);
+        let r = reference_costs::<W>(bvh, node.first as usize + 1, o);
+        let dist = |j: usize| {
+            (1..j)
+                .map(|k| l[k - 1] + r[j - k - 1])
+                .fold(f64::INFINITY, f64::min)
+        };
+        let count = prims(bvh, n);
+        let leaf = if count <= o.max_leaf_packs * p {
+            area * o.pack_cost as f64 * packs(count)
+        } else {
+            f64::INFINITY
+        };
+        let mut cost = vec![leaf.min(area * o.node_cost as f64 + dist(W))];
+        for i in 2..=W {
+            cost.push(cost[i - 2].min(dist(i)));
+        }
+        cost
+    }
+
+    /// The collapse's cost model evaluated on the wide tree it emitted.
+    fn model_cost<const W: usize>(wide: &WideBvh<W>, o: &CollapseOptions) -> f64 {
+        fn node<const W: usize>(
+            wide: &WideBvh<W>,
+            i: usize,
+            area: f64,
+            o: &CollapseOptions,
+        ) -> f64 {
+            let n = &wide.nodes[i];
+            let mut sum = area * o.node_cost as f64;
+            for s in 0..W {
+                let c = n.children[s];
+                if c == ChildRef::EMPTY {
+                    continue;
+                }
+                let a = n.child_bounds(s).half_area() as f64;
+                sum += if c.is_leaf() {
+                    a * o.pack_cost as f64 * c.packs().1 as f64
+                } else {
+                    node(wide, c.index(), a, o)
+                };
+            }
+            sum
+        }
+        node(wide, 0, wide.bounds.half_area() as f64, o)
+    }
+
+    #[test]
+    fn the_branch_free_dp_reaches_the_recurrences_optimum() {
+        // Leaves of at most 4 packs (so no oversized-leaf subtrees, which the model does not
+        // price), random boxes, every builder's tree shape.
+        for (seed, n) in [(3, 40), (4, 700), (5, 3000)] {
+            let boxes = random_boxes(n, seed);
+            for builder in [Builder::Binned, Builder::Lbvh, Builder::Ploc] {
+                let opts = BuildOptions {
+                    max_leaf_size: 8,
+                    ..BuildOptions::with_builder(builder)
+                };
+                let bvh = build_bvh2(&boxes, &opts);
+                let co = CollapseOptions::for_pack_width(4);
+                let want = reference_costs::<8>(&bvh, 0, &co)[0];
+                let got = model_cost(&collapse::<8>(&bvh, &co).unwrap(), &co);
+                assert!(
+                    (got - want).abs() <= 1e-4 * want,
+                    "{builder} n={n}: {got} vs {want}"
+                );
+                let want = reference_costs::<4>(&bvh, 0, &co)[0];
+                let got = model_cost(&collapse::<4>(&bvh, &co).unwrap(), &co);
+                assert!(
+                    (got - want).abs() <= 1e-4 * want,
+                    "{builder} n={n} W=4: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

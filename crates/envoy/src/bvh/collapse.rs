@@ -94,38 +94,55 @@ pub fn collapse<const W: usize>(
     bvh: &Bvh2,
     options: &CollapseOptions,
 ) -> Result<WideBvh<W>, CollapseError> {
-    assert!((2..=8).contains(&W), "wide nodes have 2 to 8 slots");
-    let p = options.pack_width.max(1);
     let mut out = WideBvh {
         nodes: Vec::new(),
-        pack_width: p,
+        pack_width: options.pack_width.max(1),
         pack_prims: Vec::new(),
         bounds: bvh.bounds(),
     };
+    collapse_into(bvh, options, &mut out)?;
+    Ok(out)
+}
+
+/// [`collapse`] into `out`, reusing its buffers (a renderer that rebuilds every frame then
+/// writes into memory it already has instead of fresh pages, which the kernel must clear
+/// first). On error `out` is left empty.
+pub fn collapse_into<const W: usize>(
+    bvh: &Bvh2,
+    options: &CollapseOptions,
+    out: &mut WideBvh<W>,
+) -> Result<(), CollapseError> {
+    assert!((2..=8).contains(&W), "wide nodes have 2 to 8 slots");
+    let p = options.pack_width.max(1);
+    out.nodes.clear();
+    out.pack_prims.clear();
+    out.pack_width = p;
+    out.bounds = bvh.bounds();
     if bvh.is_empty() {
-        return Ok(out);
+        return Ok(());
     }
-    // Each wide node stands for a distinct binary internal node (plus a few for oversized
-    // leaves), so this capacity is rarely exceeded; unused capacity is only address space.
-    let internal = bvh.nodes.len() / 2;
-    out.nodes = crate::memory::huge_vec(internal + 16);
-    let packs_upper_bound = bvh
+    let leaf_prims = bvh
         .nodes
         .iter()
         .filter(|n| n.is_leaf())
         .map(|n| n.count as usize)
-        .sum::<usize>()
-        .div_ceil(p)
-        + bvh.nodes.len();
+        .sum::<usize>();
+    let packs_upper_bound = leaf_prims.div_ceil(p) + bvh.nodes.len();
     if packs_upper_bound >= ChildRef::MAX_PACKS as usize {
         return Err(CollapseError::TooLarge(packs_upper_bound));
     }
+    // Each wide node stands for a distinct binary internal node (plus a few for oversized
+    // leaves), so this capacity is rarely exceeded; unused capacity is only address space.
+    crate::memory::reserve_huge(&mut out.nodes, bvh.nodes.len() / 2 + 16);
+    // Leaves pack whole binary leaves, so at most one partial pack per binary leaf.
+    out.pack_prims
+        .reserve(leaf_prims + (p - 1) * bvh.nodes.len().div_ceil(2));
     let table = solve::<W>(bvh, options);
     let mut emit = Emitter {
         bvh,
         table: &table,
         p,
-        out: &mut out,
+        out,
         prims: Vec::new(),
         walk: Vec::new(),
     };
@@ -138,7 +155,7 @@ pub fn collapse<const W: usize>(
     } else {
         emit.internal(0);
     }
-    Ok(out)
+    Ok(())
 }
 
 /// Fills the DP table bottom-up, subtrees in parallel near the root (the binary layout does

@@ -15,7 +15,7 @@ mod stats;
 mod wide;
 mod wide_quantized;
 
-pub use collapse::{CollapseError, CollapseOptions, collapse};
+pub use collapse::{CollapseError, CollapseOptions, collapse, collapse_into};
 pub use layout::{Layout, UnknownLayout};
 pub use node::Bvh2Node;
 pub(crate) use stats::node_cost;

@@ -125,15 +125,34 @@ impl TriangleBvh {
         );
         self.scratch.boxes = boxes;
         let collapse = CollapseOptions::for_pack_width(4);
-        let wide = match self.options.layout {
-            Layout::Bvh2 | Layout::Bvh2Stackless => None,
-            Layout::Bvh4 => WideTriangles::new(&self.bvh, mesh, &collapse)
+        // A wide tree of the same layout is rebuilt in its own memory.
+        let previous = std::mem::replace(
+            &mut self.storage,
+            Storage::Bvh2 {
+                tris: Vec::new(),
+                stackless: None,
+            },
+        );
+        let wide = match (self.options.layout, previous) {
+            (Layout::Bvh2 | Layout::Bvh2Stackless, previous) => {
+                self.storage = previous;
+                None
+            }
+            (Layout::Bvh4, Storage::Bvh4(mut w)) => w
+                .rebuild(&self.bvh, mesh, &collapse)
+                .is_ok()
+                .then_some(Storage::Bvh4(w)),
+            (Layout::Bvh4, _) => WideTriangles::new(&self.bvh, mesh, &collapse)
                 .ok()
                 .map(Storage::Bvh4),
-            Layout::Bvh8 => WideTriangles::new(&self.bvh, mesh, &collapse)
+            (Layout::Bvh8, Storage::Bvh8(mut w)) => w
+                .rebuild(&self.bvh, mesh, &collapse)
+                .is_ok()
+                .then_some(Storage::Bvh8(w)),
+            (Layout::Bvh8, _) => WideTriangles::new(&self.bvh, mesh, &collapse)
                 .ok()
                 .map(Storage::Bvh8),
-            Layout::Bvh8q => QuantizedTriangles::new(&self.bvh, mesh, &collapse)
+            (Layout::Bvh8q, _) => QuantizedTriangles::new(&self.bvh, mesh, &collapse)
                 .ok()
                 .map(Storage::Bvh8q),
         };
@@ -522,6 +541,36 @@ mod tests {
     use super::*;
     use crate::Builder;
     use crate::procedural::sphere;
+
+    #[test]
+    fn wide_rebuilds_in_place_answer_like_fresh_builds() {
+        // Each rebuild writes the wide tree and packs into the previous one's buffers, from a
+        // larger mesh to smaller ones and back; every answer must match a fresh build's.
+        let meshes = [sphere(40, 80), sphere(8, 12), sphere(60, 90), sphere(2, 3)];
+        for layout in [Layout::Bvh4, Layout::Bvh8, Layout::Bvh8q] {
+            let opts = BuildOptions {
+                layout,
+                ..BuildOptions::with_builder(Builder::Lbvh)
+            };
+            let mut bvh = TriangleBvh::build(&meshes[0], &opts);
+            for m in meshes.iter().chain(&meshes[..1]) {
+                bvh.rebuild(m);
+                let fresh = TriangleBvh::build(m, &opts);
+                assert_eq!(bvh.layout(), fresh.layout());
+                assert_eq!(bvh.stats(), fresh.stats());
+                let rays = crate::rays::generate_rays(
+                    crate::rays::RayKind::Incoherent,
+                    &fresh.bounds(),
+                    500,
+                    3,
+                );
+                for r in &rays {
+                    assert_eq!(bvh.intersect(r), fresh.intersect(r), "{layout:?} {r:?}");
+                    assert_eq!(bvh.occluded(r), fresh.occluded(r), "{layout:?} {r:?}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn rebuild_reuses_memory_and_matches_a_fresh_build() {

@@ -8,10 +8,10 @@
 
 use crate::bvh::{
     Bvh2, CollapseError, CollapseOptions, QuantizedNode, WideBvh, WideBvhStats, WideNodeRead,
-    collapse, quantize,
+    collapse_into, quantize,
 };
 use crate::intersect::{PackHit, PackKernel, PackRay, TrianglePack, Watertight};
-use crate::memory::huge_vec;
+use crate::memory::reserve_huge;
 use crate::traverse::{Counters, LeafQuery, Stack, WideTraversal, new_stack, traverse_wide};
 use crate::{Hit, Ray, TriangleMesh};
 #[cfg(all(
@@ -36,25 +36,63 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
         mesh: &TriangleMesh<'_>,
         options: &CollapseOptions,
     ) -> Result<Self, CollapseError> {
+        let mut wide = Self {
+            tree: WideBvh {
+                nodes: Vec::new(),
+                pack_width: P,
+                pack_prims: Vec::new(),
+                bounds: bvh.bounds(),
+            },
+            packs: Vec::new(),
+        };
+        wide.rebuild(bvh, mesh, options)?;
+        Ok(wide)
+    }
+
+    /// [`Self::new`] into this one's memory: a rebuild every frame writes into pages it
+    /// already has (fresh ones cost the kernel a clearing first).
+    pub(crate) fn rebuild(
+        &mut self,
+        bvh: &Bvh2,
+        mesh: &TriangleMesh<'_>,
+        options: &CollapseOptions,
+    ) -> Result<(), CollapseError> {
         let options = CollapseOptions {
             pack_width: P,
             ..*options
         };
-        let tree = collapse::<W>(bvh, &options)?;
-        let mut packs = huge_vec(tree.pack_count());
-        tree.pack_prims
-            .par_chunks(P)
-            .with_min_len(1 << 10)
-            .map(|ids| {
-                let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
-                let mut tris = [[Vec3::ZERO; 3]; P];
-                for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
-                    *t = mesh.triangle(i as usize);
+        self.packs.clear();
+        collapse_into::<W>(bvh, &options, &mut self.tree)?;
+        let count = self.tree.pack_count();
+        assert_eq!(
+            self.tree.pack_prims.len(),
+            count * P,
+            "packs are padded to P ids"
+        );
+        reserve_huge(&mut self.packs, count);
+        // Each pack is written straight into its slot: collecting through an iterator moved
+        // every 192-byte pack once more (measured on the 1M sphere, one thread, warm: 38 → 29
+        // ms for the packs).
+        let slots = &mut self.packs.spare_capacity_mut()[..count];
+        const PER_TASK: usize = 1 << 10;
+        slots
+            .par_chunks_mut(PER_TASK)
+            .zip(self.tree.pack_prims.par_chunks(P * PER_TASK))
+            .for_each(|(slots, ids)| {
+                for (slot, ids) in slots.iter_mut().zip(ids.chunks_exact(P)) {
+                    let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
+                    let mut tris = [[Vec3::ZERO; 3]; P];
+                    for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
+                        *t = mesh.triangle(i as usize);
+                    }
+                    slot.write(TrianglePack::new(&tris[..n], &ids[..n]));
                 }
-                TrianglePack::new(&tris[..n], &ids[..n])
-            })
-            .collect_into_vec(&mut packs);
-        Ok(Self { tree, packs })
+            });
+        // SAFETY: `pack_prims` holds exactly `count · P` ids, so the zip above gave every one
+        // of the `count` slots its chunk of `P` ids and wrote it (`write` initialises it);
+        // `count` is within the capacity `reserve_huge` made.
+        unsafe { self.packs.set_len(count) };
+        Ok(())
     }
 
     /// Bytes of nodes and packs.

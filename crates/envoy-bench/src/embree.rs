@@ -745,8 +745,14 @@ mod tests {
                 let hit = Ray::new(Vec3::new(0.25, 0.25, -2.0), Vec3::new(0.0, 0.0, 2.0));
                 let miss = Ray::new(Vec3::new(0.75, 0.75, -2.0), Vec3::new(0.0, 0.0, 2.0));
                 let h = scene.intersect(&hit);
-                // t is in units of the (unnormalised) direction, as in Envoy.
-                assert_eq!((h.prim, h.t), (0, 1.0));
+                // t is in units of the (unnormalised) direction, as in Envoy. Embree's own
+                // arithmetic is not exact: LOW quality gave 0.99999994 on a Zen 1 EPYC.
+                assert_eq!(h.prim, 0);
+                assert!(
+                    (h.t - 1.0).abs() < 1e-6,
+                    "{q:?} robust={robust}: t = {}",
+                    h.t
+                );
                 assert!((h.u - 0.25).abs() < 1e-6 && (h.v - 0.25).abs() < 1e-6);
                 assert!(!scene.intersect(&miss).is_hit());
                 assert!(scene.occluded(&hit).is_hit() && !scene.occluded(&miss).is_hit());

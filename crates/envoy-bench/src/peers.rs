@@ -735,7 +735,14 @@ mod tests {
                 assert_eq!(closest.map(|h| h.is_hit()), expect, "{name} closest");
                 assert_eq!(any.map(|h| h.is_hit()), expect, "{name} any-hit");
                 if expect[0] {
-                    assert_eq!((closest[0].prim, closest[0].t), (0, 1.0), "{name}");
+                    // Embree's LOW-quality scene gives t one ulp off on some CPUs (0.99999994
+                    // on a Zen 1 EPYC): exact for Envoy, within a few ulps for the peers.
+                    assert_eq!(closest[0].prim, 0, "{name}");
+                    assert!(
+                        (closest[0].t - 1.0).abs() < 1e-6,
+                        "{name}: t = {}",
+                        closest[0].t
+                    );
                     assert!((closest[1].t - 2.0).abs() < 1e-6, "{name}");
                 }
                 let _ = built.counters(&ctx.pool, &rays);

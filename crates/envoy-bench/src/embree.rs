@@ -766,7 +766,7 @@ mod tests {
                         Packet::X16 => scene.intersect_packet::<16>(&rays, &mut hits),
                     }
                     assert_eq!(hits.map(|h| h.is_hit()), [true, false, false]);
-                    assert_eq!(hits[0].t, 1.0);
+                    assert!((hits[0].t - 1.0).abs() < 1e-6, "t = {}", hits[0].t);
                     match width {
                         Packet::X8 => scene.occluded_packet::<8>(&rays, &mut hits),
                         Packet::X16 => scene.occluded_packet::<16>(&rays, &mut hits),

@@ -234,6 +234,12 @@ impl PreparedRay {
         self.perm
     }
 
+    /// The origin in the permuted axes, `[o[kx], o[ky], o[kz]]`.
+    #[inline(always)]
+    pub fn origin_perm(&self) -> [f32; 3] {
+        self.origin_perm
+    }
+
     /// The watertight shear `[sx, sy, sz] = [d[kx]/d[kz], d[ky]/d[kz], 1/d[kz]]`.
     #[inline(always)]
     pub fn shear(&self) -> [f32; 3] {

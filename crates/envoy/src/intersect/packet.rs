@@ -207,30 +207,56 @@ impl<C: Float> WatertightPacket<C> {
             rays.len(),
             C::WIDTH
         );
+        let mut prepared = [None; 64];
+        for (i, r) in rays.iter().enumerate().filter(|(i, _)| lanes >> i & 1 == 1) {
+            prepared[i] = Some(PreparedRay::new(r.origin, r.dir, r.tmin));
+        }
+        Self::from_prepared(&prepared[..rays.len()], lanes)
+    }
+
+    /// [`WatertightPacket::new`] from rays already prepared for the pack kernel: lane `i` is
+    /// `prepared[i]` for each bit `i` of `lanes` (lanes without a prepared ray are skipped).
+    /// Inlined, so that it runs in the caller's SIMD instruction set (out of line it lost the
+    /// caller's target features and cost 10% of a packet traversal of primary rays). Panics
+    /// when given more rays than lanes.
+    #[inline(always)]
+    pub fn from_prepared(prepared: &[Option<PreparedRay>], lanes: u64) -> Option<Self> {
+        assert!(
+            prepared.len() <= C::WIDTH,
+            "{} rays for {} lanes",
+            prepared.len(),
+            C::WIDTH
+        );
         let mut perm = None;
         let (mut o, mut sh) = ([C::splat(0.0).to_array(); 3], [C::splat(0.0).to_array(); 3]);
-        for (i, r) in rays.iter().enumerate().filter(|(i, _)| lanes >> i & 1 == 1) {
-            let p = PreparedRay::new(r.origin, r.dir, r.tmin);
+        let mut l = lanes;
+        while l != 0 {
+            let i = l.trailing_zeros() as usize;
+            l &= l - 1;
+            let Some(Some(p)) = prepared.get(i) else {
+                continue;
+            };
             if *perm.get_or_insert(p.perm()) != p.perm() {
                 return None;
             }
-            let org = r.origin.to_array();
+            let (org, shear) = (p.origin_perm(), p.shear());
             for a in 0..3 {
-                o[a].as_mut()[i] = org[p.perm()[a]];
-                sh[a].as_mut()[i] = p.shear()[a];
+                o[a].as_mut()[i] = org[a];
+                sh[a].as_mut()[i] = shear[a];
             }
         }
-        let v = |c: [C::Array; 3]| {
-            Vec3::new(
-                C::from_array(c[0]),
-                C::from_array(c[1]),
-                C::from_array(c[2]),
-            )
-        };
         Some(Self {
             perm: perm.unwrap_or([0, 1, 2]),
-            origin_perm: v(o),
-            shear: v(sh),
+            origin_perm: Vec3::new(
+                C::from_array(o[0]),
+                C::from_array(o[1]),
+                C::from_array(o[2]),
+            ),
+            shear: Vec3::new(
+                C::from_array(sh[0]),
+                C::from_array(sh[1]),
+                C::from_array(sh[2]),
+            ),
         })
     }
 }

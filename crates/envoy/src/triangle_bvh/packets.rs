@@ -338,7 +338,7 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
 {
     let proof = p.packet.tmin;
     let ns = [octant & 1, octant >> 1 & 1, octant >> 2 & 1];
-    let frame = WatertightPacket::<C>::new(p.rays, lanes);
+    let frame = WatertightPacket::<C>::from_prepared(&p.prepared[..p.rays.len()], lanes);
     // The slack folded into the reciprocals (every lane here has `tmin ≥ 0`; see the
     // single-ray walk).
     let inv = [p.packet.inv_dir.x, p.packet.inv_dir.y, p.packet.inv_dir.z];

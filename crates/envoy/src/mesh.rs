@@ -133,7 +133,7 @@ impl<'a> TriangleMesh<'a> {
     }
 
     /// The three corners of triangle `i`. Panics if `i >= triangle_count()`.
-    #[inline]
+    #[inline(always)]
     pub fn triangle(&self, i: usize) -> [Vec3; 3] {
         let [a, b, c] = self.indices[i];
         // Indices were range-checked at construction.

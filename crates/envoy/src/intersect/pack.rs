@@ -76,6 +76,7 @@ impl<const N: usize> TrianglePack<N> {
 
     /// A pack of `tris` with ids `ids` (equal lengths, at most `N`; panics otherwise).
     /// Lanes past `tris.len()` are padding.
+    #[inline]
     pub fn new(tris: &[[Vec3; 3]], ids: &[u32]) -> Self {
         assert!(
             tris.len() <= N && tris.len() == ids.len(),

@@ -23,7 +23,11 @@ fn main() {
     let reps: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(7);
     let mode = args.next().unwrap_or_default();
     let cold = mode == "cold";
-    let mesh = envoy::procedural::sphere(501, 1000);
+    let rings: u32 = std::env::var("RINGS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(500);
+    let mesh = envoy::procedural::sphere(rings + 1, 2 * rings);
     let n = mesh.triangle_count() as f64;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

@@ -490,21 +490,16 @@ pub(crate) fn morton_keys<K: LbvhKey>(
         Vec3::new(scale(e.x), scale(e.y), scale(e.z)),
     );
     let max = cells as f32;
-    // Compare-and-select keeps rounding at the top edge inside the grid and maps NaN to 0
-    // (both comparisons fail), and compiles to one instruction each, unlike `clamp`; the cast
-    // saturates, so nothing here can go out of range.
-    let cell = |v: f32, o: f32, s: f32| {
-        let q = (v - o) * s;
-        let q = if q > 0.0 { q } else { 0.0 };
-        (if q < max { q } else { max }) as u32
-    };
-    let key = |b: &Aabb, id: u32| {
+    // Everything the loop reads, by value: captured by reference, each constant was loaded
+    // again for every key.
+    let (ox, oy, oz, sx, sy, sz) = (o.x, o.y, o.z, s.x, s.y, s.z);
+    let key = move |b: &Aabb, id: u32| {
         let c = b.min + b.max;
         K::pack(
             [
-                cell(c.x, o.x, s.x),
-                cell(c.y, o.y, s.y),
-                cell(c.z, o.z, s.z),
+                grid_cell(c.x, ox, sx, max),
+                grid_cell(c.y, oy, sy, max),
+                grid_cell(c.z, oz, sz, max),
             ],
             id,
         )
@@ -513,14 +508,15 @@ pub(crate) fn morton_keys<K: LbvhKey>(
     // A warm buffer is only overwritten; a cold one is initialised once.
     ensure_len(keys, n);
     keys.truncate(n);
-    // Plain loops over chunks, so that the key computation is inlined into them.
+    // Plain loops over chunks, so that the key computation is inlined into them; `move`, so
+    // that each task holds the constants by value.
     const KEY_CHUNK: usize = 1 << 12;
     match ids {
         None => keys
             .par_chunks_mut(KEY_CHUNK)
             .zip(boxes.par_chunks(KEY_CHUNK))
             .enumerate()
-            .for_each(|(c, (keys, boxes))| {
+            .for_each(move |(c, (keys, boxes))| {
                 let base = (c * KEY_CHUNK) as u32;
                 for (j, (k, b)) in keys.iter_mut().zip(boxes).enumerate() {
                     *k = key(b, base + j as u32);
@@ -529,12 +525,28 @@ pub(crate) fn morton_keys<K: LbvhKey>(
         Some(ids) => keys
             .par_chunks_mut(KEY_CHUNK)
             .zip(ids.par_chunks(KEY_CHUNK))
-            .for_each(|(keys, ids)| {
+            .for_each(move |(keys, ids)| {
                 for (k, &i) in keys.iter_mut().zip(ids) {
                     *k = key(&boxes[i as usize], i);
                 }
             }),
     }
+}
+
+/// The grid cell `(v − o)·s` of one centre coordinate, clamped to `[0, max]` (`max` < 2^24).
+/// Compare-and-select keeps rounding at the top edge inside the grid and maps NaN to 0 (both
+/// comparisons fail); each compiles to one `maxss`/`minss`, and the clamped value converts
+/// with one `cvttss2si` instead of a saturating cast's compares and branches (measured with
+/// the constants copied into the loop: 79 → 54 instructions per key under callgrind; key pass
+/// on the 1M sphere 9.6–9.9 → 8.5 ms on one thread, Zen 3, where memory bounds it).
+#[inline(always)]
+fn grid_cell(v: f32, o: f32, s: f32, max: f32) -> u32 {
+    let q = (v - o) * s;
+    let q = if q > 0.0 { q } else { 0.0 };
+    let q = if q < max { q } else { max };
+    // SAFETY: `q` is finite and in `[0, max]` (NaN became 0 above), and `max` < 2^24 fits
+    // in an `i32`, so the truncation is exact and in range.
+    (unsafe { q.to_int_unchecked::<i32>() }) as u32
 }
 
 /// Karras's per-node step for internal node `i` of the sorted, distinct `keys`: its range
@@ -947,6 +959,38 @@ mod tests {
                 };
                 assert_eq!(xor(hi as usize, hi as usize + 1) < prev, is_left);
             }
+        }
+    }
+
+    #[test]
+    fn grid_cells_clamp_every_input_into_the_grid() {
+        // The unchecked conversion in `grid_cell` relies on the clamps: every input, however
+        // odd, lands in `[0, max]`.
+        for max in [1023.0, ((1u32 << 21) - 1) as f32] {
+            let cases = [
+                (f32::NAN, 0.0),
+                (f32::INFINITY, max),
+                (f32::NEG_INFINITY, 0.0),
+                (f32::MAX, max),
+                (-f32::MAX, 0.0),
+                (-1.0, 0.0),
+                (0.0, 0.0),
+                (0.5, 0.0),
+                (1.0, 1.0),
+                (max - 0.5, max - 1.0),
+                (max, max),
+                (max + 1.0, max),
+            ];
+            for (v, want) in cases {
+                assert_eq!(
+                    grid_cell(v, 0.0, 1.0, max),
+                    want as u32,
+                    "{v} in [0, {max}]"
+                );
+            }
+            // A NaN scale or origin also maps to cell 0.
+            assert_eq!(grid_cell(1.0, 0.0, f32::NAN, max), 0);
+            assert_eq!(grid_cell(1.0, f32::NAN, 1.0, max), 0);
         }
     }
 

@@ -270,15 +270,20 @@ fn local_lsd<K: RadixKey, const LD: u32, const LB: usize>(
     let mut in_dst = false;
     for (d, &shift) in shifts.iter().enumerate() {
         // head[v]: the next slot of digit v from the front; tail[v]: one past the next slot
-        // from the back.
-        let (mut head, mut tail) = ([0u32; LB], [0u32; LB]);
+        // from the back. Made in place from the two count tables, which are not needed after
+        // this (fresh arrays cost two 4 KiB clears per digit and bucket: with ~1000 keys per
+        // bucket, a third of the local sort's instructions).
+        let (head, tail) = (&mut even[d], &mut odd[d]);
         let mut sum = 0;
-        for v in 0..LB {
-            head[v] = sum;
-            sum += even[d][v] + odd[d][v];
-            tail[v] = sum;
+        let mut whole = false;
+        for (h, t) in head.iter_mut().zip(tail.iter_mut()) {
+            let c = *h + *t;
+            whole |= c == n as u32;
+            *h = sum;
+            sum += c;
+            *t = sum;
         }
-        if (0..LB).any(|v| tail[v] - head[v] == n as u32) {
+        if whole {
             continue; // one digit value holds every key: nothing moves
         }
         for i in 0..half {

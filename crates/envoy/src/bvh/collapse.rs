@@ -51,6 +51,10 @@ pub struct CollapseOptions {
     pub node_cost: f32,
     /// Cost of testing a ray against one pack of triangles.
     pub pack_cost: f32,
+    /// True when no primitive is referenced from two binary leaves (every builder but
+    /// spatial splits): leaves merged from several binary leaves then skip the check for
+    /// repeated primitives. False is always correct.
+    pub unique_prims: bool,
 }
 
 impl CollapseOptions {
@@ -63,6 +67,7 @@ impl CollapseOptions {
             max_leaf_packs: 4,
             node_cost: 1.0,
             pack_cost: 1.2,
+            unique_prims: false,
         }
     }
 }
@@ -142,6 +147,7 @@ pub fn collapse_into<const W: usize>(
         bvh,
         table: &table,
         p,
+        unique: options.unique_prims,
         out,
         prims: Vec::new(),
         walk: Vec::new(),
@@ -284,6 +290,8 @@ struct Emitter<'a, const W: usize> {
     bvh: &'a Bvh2,
     table: &'a [Splits],
     p: usize,
+    /// [`CollapseOptions::unique_prims`].
+    unique: bool,
     out: &'a mut WideBvh<W>,
     /// Scratch: the primitives of the leaf being emitted.
     prims: Vec<u32>,
@@ -339,6 +347,19 @@ impl<const W: usize> Emitter<'_, W> {
     /// merged here is packed once (its first reference kept): the wide leaf's box holds all
     /// those parts, so one test covers them. A single binary leaf never repeats a primitive.
     fn leaf(&mut self, n: u32) -> ChildRef {
+        let top = &self.bvh.nodes[n as usize];
+        if top.is_leaf() {
+            // The common case, one binary leaf: its primitives are packed straight from the
+            // binary tree's list, with no walk and no copy.
+            let range = top.first as usize..(top.first + top.count) as usize;
+            let bounds = top.bounds;
+            let (first, packs) = push_packs(
+                &mut self.out.pack_prims,
+                &self.bvh.prim_indices[range],
+                self.p,
+            );
+            return self.pack_run(first, packs, &bounds);
+        }
         self.prims.clear();
         self.walk.clear();
         self.walk.push(n);
@@ -352,7 +373,7 @@ impl<const W: usize> Emitter<'_, W> {
                 self.walk.push(node.first);
             }
         }
-        if !self.bvh.nodes[n as usize].is_leaf() {
+        if !self.unique {
             // Merged leaves are at most `max_leaf_packs · P` primitives: quadratic is cheap.
             let mut kept = 0;
             for i in 0..self.prims.len() {
@@ -364,16 +385,9 @@ impl<const W: usize> Emitter<'_, W> {
             }
             self.prims.truncate(kept);
         }
-        let first_pack = self.out.pack_count() as u32;
-        let packs = self.prims.len().div_ceil(self.p);
-        for chunk in self.prims.chunks(self.p) {
-            self.out.pack_prims.extend_from_slice(chunk);
-            self.out
-                .pack_prims
-                .extend(std::iter::repeat_n(u32::MAX, self.p - chunk.len()));
-        }
-        let bounds = self.bvh.nodes[n as usize].bounds;
-        self.pack_run(first_pack, packs as u32, &bounds)
+        let (first, packs) = push_packs(&mut self.out.pack_prims, &self.prims, self.p);
+        let bounds = top.bounds;
+        self.pack_run(first, packs, &bounds)
     }
 
     /// A reference to packs `first..first + count`: a leaf when they fit in one, else a wide
@@ -397,6 +411,18 @@ impl<const W: usize> Emitter<'_, W> {
         }
         ChildRef::node(index as u32)
     }
+}
+
+/// Appends `prims` to `pack_prims` as packs of `p` ids, the last padded with `u32::MAX`;
+/// returns the first new pack and the number of packs.
+#[inline]
+fn push_packs(pack_prims: &mut Vec<u32>, prims: &[u32], p: usize) -> (u32, u32) {
+    let first = (pack_prims.len() / p) as u32;
+    for chunk in prims.chunks(p) {
+        pack_prims.extend_from_slice(chunk);
+        pack_prims.extend(std::iter::repeat_n(u32::MAX, p - chunk.len()));
+    }
+    (first, prims.len().div_ceil(p) as u32)
 }
 
 #[cfg(test)]
@@ -465,6 +491,27 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn unique_prims_skips_only_a_check_that_finds_nothing() {
+        // Without spatial splits no primitive repeats, so skipping the duplicate check must
+        // give the very same wide tree.
+        let boxes = random_boxes(20_000, 11);
+        for &b in Builder::ALL.iter().filter(|b| !b.splits_primitives()) {
+            let bvh = build_bvh2(&boxes, &BuildOptions::with_builder(b));
+            let checked = CollapseOptions::for_pack_width(4);
+            let trusted = CollapseOptions {
+                unique_prims: true,
+                ..checked
+            };
+            let (a, t) = (
+                collapse::<8>(&bvh, &checked).unwrap(),
+                collapse::<8>(&bvh, &trusted).unwrap(),
+            );
+            assert_eq!(a.nodes, t.nodes, "{b:?}");
+            assert_eq!(a.pack_prims, t.pack_prims, "{b:?}");
         }
     }
 

@@ -124,7 +124,10 @@ impl TriangleBvh {
             &mut self.bvh,
         );
         self.scratch.boxes = boxes;
-        let collapse = CollapseOptions::for_pack_width(4);
+        let collapse = CollapseOptions {
+            unique_prims: !self.options.builder.splits_primitives(),
+            ..CollapseOptions::for_pack_width(4)
+        };
         // A wide tree of the same layout is rebuilt in its own memory.
         let previous = std::mem::replace(
             &mut self.storage,

@@ -32,7 +32,10 @@
 //! On a 2-core Zen 1 EPYC the DP cost the same per node on a 50K-triangle tree (in cache) as
 //! on the 1M one: it was bound by instructions, not memory. Its minimums are now integer
 //! `min`s over cost bits that carry the winning `k` (see `Solver::node`), with no branch on
-//! the data at all: DP 57 → 39 ms on one thread, whole rebuild into BVH8 227 → 212 ms.
+//! the costs: DP 57 → 39 ms on one thread, whole rebuild into BVH8 227 → 212 ms. A node with
+//! a binary leaf as a child needs only 7 of the 28 terms (one branch on the children's leaf
+//! counts picks the loop): the same table, 22% fewer DP instructions for 9% more mispredicted
+//! branches (callgrind with branch simulation, LBVH of a 160K-triangle sphere).
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
@@ -237,12 +240,30 @@ impl<const W: usize> Solver<'_, W> {
         // A child's costs stay flat beyond its leaf count, so terms past it only tie.
         let (ll, lr) = (ls.leaves as usize, rs.leaves as usize);
         let mut best = [u32::MAX; W];
-        for k in 1..W {
-            let lk = l[k - 1];
-            for j in k..W {
-                // `j + 1` slots: `k` for the left child, `j + 1 − k` for the right.
-                let c = ((lk + r[j - k]).to_bits() & !7) | k as u32;
-                best[j] = best[j].min(c);
+        if ll == 1 {
+            // A binary leaf on the left: its costs are all equal and the right's do not grow
+            // with more slots, so `k = 1` gives the least term for every `j` (and wins ties):
+            // the same answer as the full loop with 7 of its 28 terms.
+            for j in 1..W {
+                best[j] = ((l[0] + r[j - 1]).to_bits() & !7) | 1;
+            }
+        } else if lr == 1 {
+            // A binary leaf on the right: a term depends on `k` alone (the right's costs are
+            // all equal), so each `j` adds one term, `k = j`, to the best of `j − 1`.
+            let r0 = r[0];
+            let mut b = u32::MAX;
+            for j in 1..W {
+                b = b.min(((l[j - 1] + r0).to_bits() & !7) | j as u32);
+                best[j] = b;
+            }
+        } else {
+            for k in 1..W {
+                let lk = l[k - 1];
+                for j in k..W {
+                    // `j + 1` slots: `k` for the left child, `j + 1 − k` for the right.
+                    let c = ((lk + r[j - k]).to_bits() & !7) | k as u32;
+                    best[j] = best[j].min(c);
+                }
             }
         }
         let leaf = if prims <= self.max_leaf_prims {

@@ -490,16 +490,15 @@ pub(crate) fn morton_keys<K: LbvhKey>(
         Vec3::new(scale(e.x), scale(e.y), scale(e.z)),
     );
     let max = cells as f32;
-    // Everything the loop reads, by value: captured by reference, each constant was loaded
-    // again for every key.
-    let (ox, oy, oz, sx, sy, sz) = (o.x, o.y, o.z, s.x, s.y, s.z);
+    // `move`: the constants are held by value (captured by reference, each was loaded again
+    // for every key).
     let key = move |b: &Aabb, id: u32| {
         let c = b.min + b.max;
         K::pack(
             [
-                grid_cell(c.x, ox, sx, max),
-                grid_cell(c.y, oy, sy, max),
-                grid_cell(c.z, oz, sz, max),
+                grid_cell(c.x, o.x, s.x, max),
+                grid_cell(c.y, o.y, s.y, max),
+                grid_cell(c.z, o.z, s.z, max),
             ],
             id,
         )

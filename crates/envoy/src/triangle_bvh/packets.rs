@@ -86,7 +86,8 @@ where
         });
         PackQuery {
             packs: self.packs,
-            ray: PackRay::from_prepared(prepared),
+            ray: Some(PackRay::from_prepared(prepared)),
+            source: self.rays[i],
             tmax,
             hit,
             key: self.key.as_ref()[i],

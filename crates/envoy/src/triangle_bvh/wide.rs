@@ -146,7 +146,13 @@ impl<const W: usize, const P: usize> QuantizedTriangles<W, P> {
 pub(crate) struct PackQuery<'a, L: Float, const P: usize, const ANY: bool> {
     /// The packs leaves refer to.
     pub(crate) packs: &'a [TrianglePack<P>],
-    pub(crate) ray: PackRay<L>,
+    /// The ray in the pack kernel's form, made when the first leaf is reached: most camera
+    /// rays of a scene with background miss every box of the root, and for them the
+    /// watertight frame (a division, the axis permutation, thirteen broadcasts) would be made
+    /// for nothing.
+    pub(crate) ray: Option<PackRay<L>>,
+    /// The ray as given (its `tmax` unused: see `tmax`).
+    pub(crate) source: Ray,
     /// The far end of the ray, shrunk to the closest hit so far.
     pub(crate) tmax: f32,
     pub(crate) hit: Option<PackHit>,
@@ -168,7 +174,8 @@ impl<L: Float<Array = [f32; P]>, const P: usize, const ANY: bool> BatchQuery
 {
     #[inline(always)]
     fn restart(&mut self, ray: &Ray) {
-        self.ray = PackRay::new(ray.origin, ray.dir, ray.tmin);
+        self.ray = None;
+        self.source = *ray;
         self.tmax = ray.tmax;
         self.hit = None;
         self.key = 0;
@@ -202,8 +209,15 @@ impl<L: Float<Array = [f32; P]>, const P: usize, const ANY: bool> LeafQuery
     fn leaf(&mut self, first: u32, count: u32) -> bool {
         let mut found = false;
         let packs = &self.packs[first as usize..(first + count) as usize];
+        if self.ray.is_none() {
+            let r = &self.source;
+            self.ray = Some(PackRay::new(r.origin, r.dir, r.tmin));
+        }
+        let Some(ray) = &self.ray else {
+            unreachable!("prepared above")
+        };
         for (k, pack) in (first..).zip(packs) {
-            if let Some(h) = Watertight::intersect(&self.ray, pack, self.tmax) {
+            if let Some(h) = Watertight::intersect(ray, pack, self.tmax) {
                 let key = k * P as u32 + h.lane;
                 // A tie with an earlier-found hit that comes later in leaf order: keep that
                 // one. (Another lane of this pack cannot be nearer: `h` is its nearest.)
@@ -275,7 +289,8 @@ pub(crate) fn start_query<'a, L: Float<Array = [f32; P]>, const P: usize, const 
 ) -> PackQuery<'a, L, P, ANY> {
     PackQuery {
         packs,
-        ray: PackRay::new(ray.origin, ray.dir, ray.tmin),
+        ray: None,
+        source: *ray,
         tmax: ray.tmax,
         hit: None,
         key: 0,

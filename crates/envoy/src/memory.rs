@@ -32,6 +32,53 @@ pub(crate) fn reserve_huge<T>(v: &mut Vec<T>, capacity: usize) {
     }
 }
 
+/// Replaces the contents of `v` with `n` entries made in parallel: the entries are cut into
+/// chunks of `chunk`, each chunk starts a state from `init`, entry `i` is `item(i, &mut state)`,
+/// and the chunks' states are combined with `reduce` (which must be associative) into the
+/// result.
+///
+/// The entries are written straight into `v`'s memory, once: a fresh buffer is neither filled
+/// with placeholders first (a serial pass over memory that the kernel must also clear page
+/// by page on one thread) nor zeroed twice. A buffer with room for `n` is reused; otherwise
+/// it is replaced by a fresh one on huge pages ([`huge_vec`]).
+pub(crate) fn par_fill<T, A>(
+    v: &mut Vec<T>,
+    n: usize,
+    chunk: usize,
+    init: impl Fn() -> A + Sync + Send,
+    item: impl Fn(usize, &mut A) -> T + Sync + Send,
+    reduce: impl Fn(A, A) -> A + Sync + Send,
+) -> A
+where
+    T: Send,
+    A: Send,
+{
+    use rayon::prelude::*;
+    let chunk = chunk.max(1);
+    v.clear();
+    if v.capacity() < n {
+        *v = huge_vec(n);
+    }
+    let acc = v.spare_capacity_mut()[..n]
+        .par_chunks_mut(chunk)
+        .enumerate()
+        .map(|(c, slots)| {
+            let mut acc = init();
+            let base = c * chunk;
+            for (j, slot) in slots.iter_mut().enumerate() {
+                slot.write(item(base + j, &mut acc));
+            }
+            acc
+        })
+        .reduce(&init, &reduce);
+    // SAFETY: `par_chunks_mut` splits the first `n` spare slots into disjoint chunks that
+    // together cover all of them, and each chunk's loop wrote every slot of its chunk, so
+    // entries `0..n` are initialised. (Had `item` panicked, the panic would have left this
+    // function before here, with `v` empty.)
+    unsafe { v.set_len(n) };
+    acc
+}
+
 #[cfg(target_os = "linux")]
 fn advise_huge_pages(ptr: *const u8, bytes: usize) {
     if bytes < HUGE_PAGE {
@@ -72,5 +119,55 @@ mod tests {
             reserve_huge(&mut v, n + 10);
             assert!(v.capacity() >= n + 10);
         }
+    }
+
+    #[test]
+    fn par_fill_writes_every_entry_and_reduces_every_chunk() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut v: Vec<u64> = vec![7; 5];
+            // Fresh (too small), shorter (reused), empty, and one chunk longer than the rest.
+            for (n, chunk) in [(10_000, 64), (333, 1000), (0, 8), (4097, 4096), (17, 0)] {
+                let (count, sum) = par_fill(
+                    &mut v,
+                    n,
+                    chunk,
+                    || (0usize, 0u64),
+                    |i, (c, s)| {
+                        *c += 1;
+                        *s += i as u64;
+                        3 * i as u64
+                    },
+                    |a, b| (a.0 + b.0, a.1 + b.1),
+                );
+                assert_eq!(v.len(), n);
+                assert!(v.iter().enumerate().all(|(i, &x)| x == 3 * i as u64));
+                assert_eq!(count, n);
+                assert_eq!(sum, (n as u64) * (n as u64).saturating_sub(1) / 2);
+            }
+        });
+    }
+
+    #[test]
+    fn par_fill_leaves_the_vector_empty_when_an_entry_panics() {
+        let mut v: Vec<String> = vec!["old".into()];
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            par_fill(
+                &mut v,
+                1000,
+                10,
+                || (),
+                |i, _| {
+                    assert!(i != 500, "entry 500");
+                    i.to_string()
+                },
+                |_, _| (),
+            )
+        }));
+        assert!(r.is_err());
+        assert!(v.is_empty());
     }
 }

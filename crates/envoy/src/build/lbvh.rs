@@ -504,31 +504,29 @@ pub(crate) fn morton_keys<K: LbvhKey>(
         )
     };
     let n = ids.map_or(boxes.len(), <[u32]>::len);
-    // A warm buffer is only overwritten; a cold one is initialised once.
-    ensure_len(keys, n);
-    keys.truncate(n);
-    // Plain loops over chunks, so that the key computation is inlined into them; `move`, so
-    // that each task holds the constants by value.
+    // Written once, in parallel (see `par_fill`); `move`, so that each task holds the
+    // constants by value.
     const KEY_CHUNK: usize = 1 << 12;
     match ids {
-        None => keys
-            .par_chunks_mut(KEY_CHUNK)
-            .zip(boxes.par_chunks(KEY_CHUNK))
-            .enumerate()
-            .for_each(move |(c, (keys, boxes))| {
-                let base = (c * KEY_CHUNK) as u32;
-                for (j, (k, b)) in keys.iter_mut().zip(boxes).enumerate() {
-                    *k = key(b, base + j as u32);
-                }
-            }),
-        Some(ids) => keys
-            .par_chunks_mut(KEY_CHUNK)
-            .zip(ids.par_chunks(KEY_CHUNK))
-            .for_each(move |(keys, ids)| {
-                for (k, &i) in keys.iter_mut().zip(ids) {
-                    *k = key(&boxes[i as usize], i);
-                }
-            }),
+        None => crate::memory::par_fill(
+            keys,
+            n,
+            KEY_CHUNK,
+            || (),
+            move |i, _| key(&boxes[i], i as u32),
+            |_, _| (),
+        ),
+        Some(ids) => crate::memory::par_fill(
+            keys,
+            n,
+            KEY_CHUNK,
+            || (),
+            move |i, _| {
+                let id = ids[i];
+                key(&boxes[id as usize], id)
+            },
+            |_, _| (),
+        ),
     }
 }
 

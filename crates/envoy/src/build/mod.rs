@@ -377,26 +377,24 @@ pub fn build_bvh2_into(
 /// Computing them while the boxes are made saves the LBVH a pass over them.
 pub(crate) fn collect_boxes(
     n: usize,
-    f: impl Fn(usize) -> Aabb + Sync,
+    f: impl Fn(usize) -> Aabb + Sync + Send,
     boxes: &mut Vec<Aabb>,
 ) -> Option<Aabb> {
     const CHUNK: usize = 1 << 14;
-    // Every entry is overwritten below; resizing a reused buffer of the same length is free.
-    boxes.resize(n, Aabb::EMPTY);
-    boxes
-        .par_chunks_mut(CHUNK)
-        .enumerate()
-        .map(|(c, chunk)| {
-            let mut sums = Aabb::EMPTY;
-            let mut ok = true;
-            for (i, b) in chunk.iter_mut().enumerate() {
-                *b = f(c * CHUNK + i);
-                ok &= b.is_valid() && b.is_finite();
-                sums = sums.grow_point_finite(b.min + b.max);
-            }
-            ok.then_some(sums)
-        })
-        .reduce(|| Some(Aabb::EMPTY), |a, b| Some(a?.union_finite(b?)))
+    let (sums, ok) = crate::memory::par_fill(
+        boxes,
+        n,
+        CHUNK,
+        || (Aabb::EMPTY, true),
+        |i, (sums, ok)| {
+            let b = f(i);
+            *ok &= b.is_valid() && b.is_finite();
+            *sums = sums.grow_point_finite(b.min + b.max);
+            b
+        },
+        |a, b| (a.0.union_finite(b.0), a.1 && b.1),
+    );
+    ok.then_some(sums)
 }
 
 /// As [`build_bvh2_into`]; `all_valid` is [`collect_boxes`]'s answer for `boxes` (or `None`

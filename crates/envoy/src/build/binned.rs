@@ -30,6 +30,10 @@ const BINS: usize = 32;
 const SMALL_NODE_BINS: usize = 16;
 /// Nodes with at least this many primitives use all [`BINS`] bins.
 const FULL_BINS_FROM: usize = 1024;
+/// Nodes with at least this many primitives fill two sets of bins (see `Bins::fill`).
+/// Measured on the 1M-triangle sphere (same process, alternating builds, medians of 10): tree
+/// 544.2 → 533.6 ms on one thread, 290.9 → 284.3 ms on two; from 64 or 2048: no difference.
+const TWO_SETS_FROM: usize = 256;
 /// Nodes with at least this many primitives bin in parallel chunks.
 const PARALLEL_BINNING: usize = 1 << 15;
 /// Nodes with at least this many primitives build their children as separate tasks.
@@ -272,14 +276,41 @@ impl Bins {
     }
 
     /// Adds the primitives in `boxes` to the (cleared) bins.
+    ///
+    /// Neighbouring primitives are usually neighbours in space too, so they fall in the same
+    /// bins: with one set of bins, each update would wait for the previous primitive's store
+    /// to the same bin (a load-after-store chain through memory). Large nodes therefore fill
+    /// two sets, even and odd primitives, and merge them at the end.
     fn fill(&mut self, boxes: &[SimdBox], binner: &Binner) {
-        for b in boxes {
-            let bin = binner.bins(b.centre2());
-            for (axis, &k) in bin.iter().enumerate() {
-                let slot = &mut self.boxes[axis][k];
-                *slot = slot.union(*b);
-                self.counts[axis][k] += 1;
+        if boxes.len() < TWO_SETS_FROM {
+            for b in boxes {
+                self.add(b, binner);
             }
+            return;
+        }
+        let mut odd = Bins {
+            boxes: [[SimdBox::empty(); BINS]; 3],
+            counts: [[0; BINS]; 3],
+        };
+        let mut pairs = boxes.chunks_exact(2);
+        for pair in &mut pairs {
+            self.add(&pair[0], binner);
+            odd.add(&pair[1], binner);
+        }
+        for b in pairs.remainder() {
+            self.add(b, binner);
+        }
+        self.merge(&odd, binner.count);
+    }
+
+    /// Adds one primitive to its bin on each axis.
+    #[inline(always)]
+    fn add(&mut self, b: &SimdBox, binner: &Binner) {
+        let bin = binner.bins(b.centre2());
+        for (axis, &k) in bin.iter().enumerate() {
+            let slot = &mut self.boxes[axis][k];
+            *slot = slot.union(*b);
+            self.counts[axis][k] += 1;
         }
     }
 
@@ -700,6 +731,29 @@ mod tests {
     use crate::build::test_support::{assert_same_tree_on_one_and_two_threads, random_boxes};
     use crate::build::{BuildOptions, Builder, build_bvh2};
     use envoy_math::{Aabb, Vec3};
+
+    #[test]
+    fn two_sets_of_bins_fill_exactly_like_one() {
+        use super::{Binner, Bins, NodeInfo, SimdBox, TWO_SETS_FROM};
+        for n in [TWO_SETS_FROM - 1, TWO_SETS_FROM, 1001, 4096] {
+            let boxes: Vec<SimdBox> = random_boxes(n, 3).iter().map(SimdBox::from_aabb).collect();
+            let node = NodeInfo::of(&boxes);
+            let binner = Binner::new(&node.centres, n);
+            let mut two = Bins::new();
+            two.fill(&boxes, &binner);
+            let mut one = Bins::new();
+            for b in &boxes {
+                one.add(b, &binner);
+            }
+            assert_eq!(two.counts, one.counts, "{n} boxes");
+            for axis in 0..3 {
+                for k in 0..binner.count {
+                    let (a, b) = (two.boxes[axis][k].to_aabb(), one.boxes[axis][k].to_aabb());
+                    assert_eq!(a, b, "{n} boxes, axis {axis}, bin {k}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn trees_are_valid_for_small_large_and_odd_inputs() {

@@ -209,7 +209,17 @@ impl<B: Float> WideTraversal<B> {
         mask &= mask - 1;
         let mut sp = self.sp;
         if mask == 0 {
-            let (a, f) = if !Q::ANY_HIT && d[c1] < d[c0] {
+            // Closest hit: the nearer first. Any hit: the farther first. Occlusion rays start
+            // on a surface, and the boxes around their origin hold that surface, which they
+            // pass through; an occluder lies farther on. Nodes / triangles per any-hit ray,
+            // near-first → far-first (1 thread, 3·10^5 rays per set): sphere shadow
+            // 10.7 / 7.2 → 10.6 / 6.9, incoherent 7.9 / 3.5 → 7.7 / 3.6; dragon shadow
+            // 11.3 / 6.7 → 11.2 / 6.5, bounce 11.4 / 6.0 → 11.1 / 5.8; sponza shadow
+            // 2.0 / 0.9 → 1.8 / 0.8, incoherent 5.9 / 4.5 → 5.6 / 4.2 (dragon primary
+            // 3.4 → 3.5 nodes, the only set with more).
+            let (a, f) = if Q::ANY_HIT {
+                if d[c1] > d[c0] { (c1, c0) } else { (c0, c1) }
+            } else if d[c1] < d[c0] {
                 (c1, c0)
             } else {
                 (c0, c1)

@@ -37,9 +37,9 @@ pub(crate) fn reserve_huge<T>(v: &mut Vec<T>, capacity: usize) {
 /// and the chunks' states are combined with `reduce` (which must be associative) into the
 /// result.
 ///
-/// The entries are written straight into `v`'s memory, once: a fresh buffer is neither filled
+/// The entries are written straight into `v`'s memory, once: a fresh buffer is not filled
 /// with placeholders first (a serial pass over memory that the kernel must also clear page
-/// by page on one thread) nor zeroed twice. A buffer with room for `n` is reused; otherwise
+/// by page on one thread). A buffer with room for `n` is reused; otherwise
 /// it is replaced by a fresh one on huge pages ([`huge_vec`]).
 pub(crate) fn par_fill<T, A>(
     v: &mut Vec<T>,

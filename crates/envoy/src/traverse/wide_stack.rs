@@ -7,8 +7,9 @@
 //! (`W` wide), giving a hit mask and each child's entry distance. Then, as in Embree's BVHN
 //! traversal, the common cases are handled without sorting: no child hit → pop; one → descend
 //! with no stack traffic; two → push the farther, descend into the nearer; more → push them
-//! all, sort those few entries by distance (nearest on top) and pop the nearest. Popped entries
-//! farther than the closest hit so far are dropped. Leaves are handed to the [`LeafQuery`]
+//! all, sort those few entries by distance (nearest on top) and pop the nearest. Any-hit
+//! queries descend into the farther of two and leave three or more unsorted (see
+//! [`WideTraversal::step`]). Popped entries farther than the closest hit so far are dropped. Leaves are handed to the [`LeafQuery`]
 //! (triangle packs, tested in SIMD by the caller's kernel).
 //!
 //! The box test is the conservative one of the binary traversal ([`super::bvh2_stack`]):
@@ -299,7 +300,7 @@ fn slab<B: Float<Array = [f32; W]>, const W: usize, N: WideNodeRead<W>>(
 }
 
 /// Walks the wide tree `nodes` with `ray`, calling `query.leaf(first_pack, pack_count)` for each
-/// leaf reached, nearest first. `proof` is any value of `B` (see [`WideTraversal::new`]). The
+/// leaf reached (nearest first for closest-hit queries). `proof` is any value of `B` (see [`WideTraversal::new`]). The
 /// ray must be valid ([`Ray::is_valid`]).
 #[inline(always)]
 pub(crate) fn traverse_wide<B, const W: usize, N, Q, C>(

@@ -254,6 +254,28 @@ impl Peer {
         Peer::Envoy(Builder::Sah, Layout::Bvh2)
     }
 
+    /// A clustered Envoy peer of any size: `envoy-<builder>-<partition><K>` (K from 1 to
+    /// `envoy::cluster::MAX_CLUSTER_SIZE`) or `envoy-<builder>-<partition>-page`, for a
+    /// partition this build has; [`Peer::available`] lists only a few sizes.
+    fn parse_clustered(name: &str) -> Option<Peer> {
+        let (builder, rest) = name.strip_prefix("envoy-")?.split_once('-')?;
+        let builder: Builder = builder.parse().ok()?;
+        if rest.parse::<Layout>().is_ok() {
+            // `envoy-sah-bvh8` names a layout (the default one, listed as `envoy-sah`), not
+            // BVH clusters of 8.
+            return None;
+        }
+        let (partition, size) = match rest.strip_suffix("-page") {
+            Some(p) => (p, ClusterSize::Page),
+            None => {
+                let (p, k) = rest.split_at(rest.find(|c: char| c.is_ascii_digit())?);
+                (p, k.parse().ok()?)
+            }
+        };
+        let partition: Partition = partition.parse().ok()?;
+        (partition != Partition::None).then_some(Peer::EnvoyClustered(builder, partition, size))
+    }
+
     /// Parses a comma-separated list of peer names (`all` for every available one).
     pub fn parse_list(s: &str) -> Result<Vec<Peer>> {
         let available = Self::available();
@@ -263,8 +285,9 @@ impl Peer {
                 out.extend(available.iter().copied());
                 continue;
             }
-            match available.iter().find(|p| p.name() == name) {
-                Some(&p) => out.push(p),
+            let found = available.iter().copied().find(|p| p.name() == name);
+            match found.or_else(|| Self::parse_clustered(name)) {
+                Some(p) => out.push(p),
                 None => {
                     let names: Vec<String> = available.iter().map(|p| p.name()).collect();
                     let hint = [
@@ -757,5 +780,22 @@ mod tests {
             assert_eq!(Peer::parse_list(&p.name()).unwrap(), vec![p]);
         }
         assert!(Peer::parse_list("nope").is_err());
+        // Clustered peers of any size parse, beyond the sizes listed.
+        assert_eq!(
+            Peer::parse_list("envoy-lbvh-morton16,envoy-sah-bvh-page").unwrap(),
+            vec![
+                Peer::EnvoyClustered(Builder::Lbvh, Partition::Morton, ClusterSize::Triangles(16)),
+                Peer::EnvoyClustered(Builder::Sah, Partition::Bvh, ClusterSize::Page),
+            ]
+        );
+        for bad in [
+            "envoy-lbvh-morton0",
+            "envoy-lbvh-none16",
+            "envoy-lbvh-morton",
+            "envoy-x-bvh16",
+            "envoy-sah-bvh8",
+        ] {
+            assert!(Peer::parse_list(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -110,10 +110,12 @@ fn every_partition_covers_every_triangle_once_within_the_limit() {
 }
 
 #[test]
-fn metis_clusters_are_compact() {
-    // On a closed surface, METIS's connected patches have smaller boxes than runs along the
-    // Z-curve (whose runs jump between octants).
+fn partitions_are_more_compact_than_plain_runs_along_the_curve() {
+    // On a closed surface, plain runs of K along the Z-curve (the seed's Z-curve clusters)
+    // straddle the curve's jumps between cells; every partitioner's clusters have smaller
+    // boxes than those runs.
     let mesh = sphere(60, 90);
+    let b = boxes(&mesh);
     let opts = BuildOptions {
         cluster_size: ClusterSize::Triangles(64),
         ..BuildOptions::default()
@@ -128,15 +130,31 @@ fn metis_clusters_are_compact() {
         );
         bvh.cluster_stats().unwrap().box_area_sum
     };
-    let (metis, morton, tree) = (
-        area(Partition::Metis),
-        area(Partition::Morton),
-        area(Partition::Bvh),
+    let ids: Vec<u32> = (0..mesh.triangle_count() as u32).collect();
+    let runs = Partitioning::runs(
+        envoy::cluster::by_morton::sort_by_morton(&b, ids, opts.morton_bits),
+        64,
     );
-    // The SAH tree's cut gives the tightest boxes; the Z-curve's jumps the loosest.
-    assert!(tree > 0.0 && tree < morton, "bvh {tree} vs morton {morton}");
+    let triangle_area: f64 = b.iter().map(|x| x.half_area() as f64).sum();
+    let runs_area = (0..runs.len())
+        .map(|c| {
+            let cluster = runs
+                .cluster(c)
+                .iter()
+                .fold(Aabb::EMPTY, |x, &i| x.union(b[i as usize]));
+            cluster.half_area() as f64
+        })
+        .sum::<f64>()
+        / triangle_area;
+    let (morton, tree) = (area(Partition::Morton), area(Partition::Bvh));
+    assert!(
+        tree > 0.0 && tree < runs_area,
+        "bvh {tree} vs runs {runs_area}"
+    );
+    assert!(morton < runs_area, "morton {morton} vs runs {runs_area}");
     if Partition::Metis.available() {
-        assert!(metis <= morton * 1.1, "metis {metis} vs morton {morton}");
+        let metis = area(Partition::Metis);
+        assert!(metis < runs_area, "metis {metis} vs runs {runs_area}");
     }
 }
 

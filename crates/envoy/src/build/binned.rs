@@ -133,7 +133,7 @@ type F4 = envoy_math::F32x4;
 /// Embree's and tinybvh's binning). The empty box is all +∞. 32 bytes, one per primitive.
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(32))]
-struct SimdBox {
+pub(crate) struct SimdBox {
     lo: F4,
     neg_hi: F4,
 }
@@ -141,7 +141,7 @@ struct SimdBox {
 impl SimdBox {
     /// The empty box (+∞ everywhere).
     #[inline(always)]
-    fn empty() -> Self {
+    pub(crate) fn empty() -> Self {
         Self {
             lo: F4::splat(f32::INFINITY),
             neg_hi: F4::splat(f32::INFINITY),
@@ -149,7 +149,7 @@ impl SimdBox {
     }
 
     #[inline(always)]
-    fn from_aabb(b: &Aabb) -> Self {
+    pub(crate) fn from_aabb(b: &Aabb) -> Self {
         Self {
             lo: F4::from_array([b.min.x, b.min.y, b.min.z, 0.0]),
             neg_hi: F4::from_array([-b.max.x, -b.max.y, -b.max.z, 0.0]),
@@ -157,7 +157,7 @@ impl SimdBox {
     }
 
     #[inline(always)]
-    fn to_aabb(self) -> Aabb {
+    pub(crate) fn to_aabb(self) -> Aabb {
         let (l, h) = (self.lo.to_array(), (-self.neg_hi).to_array());
         Aabb::new(Vec3::new(l[0], l[1], l[2]), Vec3::new(h[0], h[1], h[2]))
     }
@@ -170,7 +170,7 @@ impl SimdBox {
     }
 
     #[inline(always)]
-    fn union(self, o: Self) -> Self {
+    pub(crate) fn union(self, o: Self) -> Self {
         Self {
             lo: self.lo.fast_min(o.lo),
             neg_hi: self.neg_hi.fast_min(o.neg_hi),
@@ -191,7 +191,7 @@ impl SimdBox {
 
     /// Half the surface area (`SahCost`'s unit); 0 for the empty box.
     #[inline(always)]
-    fn half_area(&self) -> f32 {
+    pub(crate) fn half_area(&self) -> f32 {
         let e = self.extent().to_array();
         let a = e[0] * e[1] + e[1] * e[2] + e[2] * e[0];
         if e[0] >= 0.0 { a } else { 0.0 }

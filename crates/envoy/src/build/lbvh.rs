@@ -471,6 +471,17 @@ fn build_with<K: LbvhKey>(
     timings
 }
 
+/// The keys of the primitives `ids` (valid boxes), sorted along the Morton curve (equal codes
+/// by id): the LBVH's first two phases, for the partitioners that cut the curve
+/// ([`crate::cluster::by_morton`]).
+pub(crate) fn sorted_keys<K: LbvhKey>(boxes: &[Aabb], ids: &[u32], keys: &mut Vec<K>) {
+    let centre_sums = super::morton::centre_sum_bounds(boxes, ids);
+    morton_keys(boxes, Some(ids), &centre_sums, keys);
+    let mut tmp = Vec::new();
+    reserve_fresh(&mut tmp, keys.len());
+    radix_sort_keys(keys, &mut tmp, 32, 32 + K::BITS.total_bits());
+}
+
 /// The keys of the primitives (`ids`, or all of `boxes`), in id order, into `keys`.
 pub(crate) fn morton_keys<K: LbvhKey>(
     boxes: &[Aabb],

@@ -187,6 +187,11 @@ fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Splits> {
 /// tasks: up to 2^12 tasks, plenty for any core count, each cheap to spawn.
 const PARALLEL_DEPTH: u32 = 12;
 
+/// Trees of fewer binary nodes are solved by one task: for the small trees inside clusters
+/// (tens of nodes, thousands of trees collapsed in parallel) a task per node costs more than
+/// the node.
+const SERIAL_BELOW: usize = 1 << 12;
+
 /// The DP over one tree.
 struct Solver<'a, const W: usize> {
     nodes: &'a [Bvh2Node],
@@ -220,7 +225,7 @@ impl<const W: usize> Solver<'_, W> {
                 envoy_math::prefetch(g);
             }
         }
-        let (ls, rs) = if depth < PARALLEL_DEPTH {
+        let (ls, rs) = if depth < PARALLEL_DEPTH && self.nodes.len() >= SERIAL_BELOW {
             rayon::join(
                 || self.node(n.first, depth + 1),
                 || self.node(n.first + 1, depth + 1),

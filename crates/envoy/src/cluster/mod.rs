@@ -13,21 +13,21 @@
 //! | [`Partition`] | module | algorithm |
 //! |---|---|---|
 //! | `bvh` | [`by_bvh`] | a binned-SAH BVH over the triangles, cut at the topmost nodes with ≤ `K` triangles |
-//! | `morton` | [`by_morton`] | sort by Morton code (Z-order curve), cut into runs of `K` |
+//! | `morton` | [`by_morton`] | sort by Morton code (Z-order curve), cut at the radix tree's splits into runs of ≤ `K` |
 //! | `metis` | [`by_metis`] | METIS k-way partition of the mesh's dual graph into ⌈n/K⌉ parts (cargo feature `metis`) |
 //!
 //! Inside a cluster the triangles keep the partitioner's order (along the Z-curve for
-//! `morton` and `metis`, depth-first leaf order for `bvh`), are packed four at a time into the
-//! watertight SIMD packs the wide layouts use, and get a small fixed-shape 8-wide tree over
-//! consecutive packs ([`set`]). The tree over clusters is collapsed to BVH8 with one
-//! cluster per leaf; a leaf hands its cluster to the same wide traversal
-//! ([`crate::traverse`]), run again on the cluster's inner tree ([`query`]).
+//! `morton` and `metis`, depth-first leaf order for `bvh`), are cut by the SAH in that order
+//! into a small 8-wide tree over watertight SIMD packs of four, the wide layouts' leaves
+//! ([`set`]). The tree over clusters is collapsed to BVH8 with one cluster per leaf, and for
+//! tracing each cluster's inner tree is spliced in under its leaf's slot (laid out as in a
+//! [`ClusterSet`], with absolute references), so that the same wide traversal
+//! ([`crate::traverse`]) walks both levels in one go.
 
 pub mod by_bvh;
 pub mod by_metis;
 pub mod by_morton;
 pub mod metrics;
-pub(crate) mod query;
 pub mod set;
 
 pub use metrics::ClusterStats;
@@ -35,7 +35,8 @@ pub use set::{Cluster, ClusterSet};
 
 use crate::TriangleMesh;
 use crate::build::{BuildOptions, BuildScratch, build_bvh2_into_checked, collect_valid_ids};
-use crate::bvh::{Bvh2, CollapseOptions, WideBvh, collapse};
+use crate::bvh::{Bvh2, CollapseOptions, collapse};
+use crate::triangle_bvh::wide::WideTriangles;
 use envoy_math::Aabb;
 use rayon::prelude::*;
 use std::fmt;
@@ -241,12 +242,15 @@ pub fn partition_triangles(
     }
 }
 
-/// A BVH8 over clusters (one cluster per leaf) and the clusters, in leaf order.
+/// A BVH8 over clusters with the clusters spliced in (`set::spliced`): what a
+/// [`crate::TriangleBvh`] with a partition traces.
 #[derive(Clone, Debug)]
 pub(crate) struct ClusteredTriangles {
-    /// The tree over clusters; leaf `ChildRef::leaf(c, 1)` is `set.clusters[c]`.
-    pub(crate) tree: WideBvh<8>,
-    pub(crate) set: ClusterSet,
+    /// The tree over clusters, each cluster's inner tree under its leaf's slot, over the
+    /// clusters' packs.
+    pub(crate) traced: WideTriangles<8, 4>,
+    /// Triangles in clusters.
+    pub(crate) triangles: usize,
     pub(crate) stats: ClusterStats,
 }
 
@@ -254,8 +258,8 @@ impl ClusteredTriangles {
     /// Partitions `mesh` (whose per-triangle `boxes` are given) with `options.partition`,
     /// builds the binary tree over the clusters into `top` with `options.builder` (binned SAH
     /// for a builder that splits primitives; its primitive ids are cluster numbers of the
-    /// partition), and collapses it to BVH8. `None` when the tree is too large for the wide
-    /// layout.
+    /// partition), collapses it to BVH8 and splices the clusters in. `None` when the tree is
+    /// too large for the wide layout.
     pub(crate) fn build(
         mesh: &TriangleMesh<'_>,
         boxes: &[Aabb],
@@ -297,7 +301,7 @@ impl ClusteredTriangles {
         let tree = collapse::<8>(top, &collapse_options).ok()?;
         // Page-sized clusters need the fixed inner shape, whose size is known in advance.
         let fixed = options.cluster_size == ClusterSize::Page;
-        let set = ClusterSet::build(mesh, boxes, &part, &cluster_boxes, &tree.pack_prims, fixed);
+        let triangles = part.order.len();
         let stats = ClusterStats::measure(
             options.partition,
             k,
@@ -307,18 +311,66 @@ impl ClusteredTriangles {
             top,
             partition_ms,
         );
-        Some(Self { tree, set, stats })
+        let traced = set::spliced(mesh, boxes, &part, &tree.pack_prims, fixed, &tree)?;
+        Some(Self {
+            traced,
+            triangles,
+            stats,
+        })
     }
 
-    /// Bytes of the tree's nodes and of the clusters.
+    /// Bytes of the tree's nodes and packs.
     pub(crate) fn memory_bytes(&self) -> usize {
-        std::mem::size_of_val(self.tree.nodes.as_slice()) + self.set.memory_bytes()
+        self.traced.memory_bytes()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::build::Builder;
+
+    /// The traced form of every partition is a valid wide tree over every triangle once,
+    /// also when the tree over clusters has leaves of several clusters (identical
+    /// triangles, which no builder can split apart by their boxes).
+    #[test]
+    fn spliced_trees_are_valid_and_hold_every_triangle_once() {
+        let sphere = crate::procedural::sphere(20, 30);
+        let tri = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        let stacked = TriangleMesh::new(
+            tri.repeat(40),
+            (0..40u32).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect(),
+        )
+        .unwrap();
+        for mesh in [&sphere, &stacked] {
+            let n = mesh.triangle_count();
+            let boxes: Vec<Aabb> = (0..n).map(|i| mesh.hittable_bounds(i)).collect();
+            for &partition in Partition::ALL.iter().filter(|p| p.available()) {
+                for builder in [Builder::Sah, Builder::Binned, Builder::Lbvh] {
+                    for k in [1, 5, 64] {
+                        let options = BuildOptions {
+                            partition,
+                            cluster_size: ClusterSize::Triangles(k),
+                            ..BuildOptions::with_builder(builder)
+                        };
+                        let (mut scratch, mut top) = (BuildScratch::default(), Bvh2::empty());
+                        let c = ClusteredTriangles::build(
+                            mesh,
+                            &boxes,
+                            &options,
+                            &mut scratch,
+                            &mut top,
+                        )
+                        .unwrap();
+                        let what = format!("{partition} {builder} K={k} n={n}");
+                        c.traced.tree.validate(Some(&boxes)).expect(&what);
+                        assert_eq!(c.traced.tree.stats().primitives, n, "{what}");
+                        assert_eq!(c.triangles, n, "{what}");
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn names_round_trip() {

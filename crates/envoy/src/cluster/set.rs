@@ -1,13 +1,18 @@
 //! [`Cluster`]: up to `K` triangles as SIMD packs under a small 8-wide tree, self-contained and
 //! position-independent; [`ClusterSet`]: many of them in three flat arrays.
 //!
-//! A cluster's triangles, in the partitioner's order (spatially coherent: along the Z-curve, or
-//! in a BVH's leaf order), are packed four at a time into watertight [`TrianglePack`]s (the
-//! wide layouts' leaves) under a small tree of [`WideNode<8>`]s, in one of two shapes:
+//! A cluster's triangles come in the partitioner's order (spatially coherent: along the
+//! Z-curve, or in a BVH's leaf order), and are packed four at a time into watertight
+//! [`TrianglePack`]s (the wide layouts' leaves) under a small tree of [`WideNode<8>`]s, in one
+//! of two shapes:
 //!
-//! * **SAH-collapsed** (the default): a binary tree that halves the list, in whole packs, down
-//!   to single packs, collapsed to 8-wide nodes and leaves of one to four packs by the SAH
-//!   dynamic programme of [`crate::bvh::collapse`] (as the unclustered layouts are);
+//! * **SAH-collapsed** (the default): top-down SAH cuts of the cluster's triangles *in that
+//!   order* (a sweep over prefix and suffix boxes finds each node's best cut among its `n − 1`
+//!   positions; no sorting), collapsed to 8-wide nodes and leaves of one to four packs by the
+//!   SAH dynamic programme of [`crate::bvh::collapse`] (as the unclustered layouts are). Before,
+//!   the list was halved in whole packs regardless of the boxes: on the 1M sphere a ray
+//!   tested 2.7 triangles per primary ray in `bvh` clusters of 64, now 1.5, as many as in the
+//!   unclustered SAH tree;
 //! * **fixed** (page mode, whose size must be known before building): `p ≤ 24` packs are one
 //!   node whose `min(p, 8)` slots are leaves of one to three consecutive packs; more are one
 //!   node over 8 subtrees of equal shares. 80 triangles (20 packs) are then one 256-byte node
@@ -18,9 +23,11 @@
 
 use super::Partitioning;
 use crate::TriangleMesh;
-use crate::bvh::{Bvh2, Bvh2Node, ChildRef, CollapseOptions, WideNode, collapse};
+use crate::build::binned::SimdBox;
+use crate::bvh::{Bvh2, Bvh2Node, ChildRef, CollapseOptions, WideBvh, WideNode, collapse_into};
 use crate::intersect::TrianglePack;
-use envoy_math::{Aabb, Vec3};
+use crate::triangle_bvh::wide::{WideTriangles, write_packs};
+use envoy_math::Aabb;
 use rayon::prelude::*;
 
 /// Triangles per pack.
@@ -131,62 +138,282 @@ fn fixed_inner(boxes: &[Aabb], ids: &[u32]) -> Inner {
     (nodes, slots)
 }
 
-/// The SAH-collapsed inner tree: a binary tree that halves the list (in whole packs) down to
-/// single packs, collapsed to 8-wide nodes and leaves of one to four packs by
-/// [`crate::bvh::collapse`]'s SAH dynamic programme.
-fn sah_inner(boxes: &[Aabb], ids: &[u32]) -> Inner {
-    fn split(bvh: &mut Bvh2, boxes: &[Aabb], ids: &[u32], at: usize, lo: usize, hi: usize) -> Aabb {
-        if hi - lo <= PACK {
-            let b = ids[lo..hi]
-                .iter()
-                .fold(Aabb::EMPTY, |b, &i| b.union(boxes[i as usize]));
-            bvh.nodes[at] = Bvh2Node::leaf(b, lo as u32, (hi - lo) as u32);
-            return b;
-        }
-        let mid = lo + PACK * (hi - lo).div_ceil(PACK).div_euclid(2);
-        let first = bvh.nodes.len();
-        bvh.nodes.extend([Bvh2Node::leaf(Aabb::EMPTY, 0, 1); 2]);
-        let b = split(bvh, boxes, ids, first, lo, mid).union(split(
-            bvh,
-            boxes,
-            ids,
-            first + 1,
-            mid,
-            hi,
-        ));
-        bvh.nodes[at] = Bvh2Node::internal(b, first as u32);
-        b
+/// Working buffers for the inner trees of one task's clusters, reused cluster to cluster.
+#[derive(Default)]
+struct InnerScratch {
+    boxes: Vec<SimdBox>,
+    /// `suffix_area[i]`: half-area of the box of the current node's boxes `i..`.
+    suffix_area: Vec<f32>,
+    bvh: Bvh2,
+    wide: WideBvh<8>,
+}
+
+/// The SAH-collapsed inner tree, into `scratch.wide`: top-down SAH splits of the cluster's
+/// triangles *in the partitioner's order* (a spatially coherent order: the Z-curve, or a
+/// BVH's leaf order), each node cut where the surface area heuristic says among its `n − 1`
+/// positions in that order (one sweep over prefix and suffix boxes, no sorting), then
+/// collapsed to 8-wide nodes and leaves of one to four packs by [`crate::bvh::collapse`]'s
+/// SAH dynamic programme, as the unclustered layouts are. Its pack slots hold cluster-local
+/// indices. False (nothing written) if the collapse fails, which at most `MAX_CLUSTER_SIZE`
+/// triangles cannot make it do.
+fn sah_inner(scratch: &mut InnerScratch, boxes: &[Aabb], ids: &[u32]) -> bool {
+    let n = ids.len();
+    scratch.boxes.clear();
+    scratch
+        .boxes
+        .extend(ids.iter().map(|&i| SimdBox::from_aabb(&boxes[i as usize])));
+    scratch.suffix_area.resize(n, 0.0);
+    let bvh = &mut scratch.bvh;
+    bvh.nodes.clear();
+    bvh.prim_indices.clear();
+    bvh.prim_indices.extend(0..n as u32);
+    bvh.nodes.push(Bvh2Node::leaf(Aabb::EMPTY, 0, 1)); // the root, filled in below
+    let bounds = scratch
+        .boxes
+        .iter()
+        .fold(SimdBox::empty(), |b, x| b.union(*x));
+    subdivide(
+        &scratch.boxes,
+        &mut scratch.suffix_area,
+        &mut bvh.nodes,
+        0,
+        0,
+        n,
+        bounds,
+    );
+    collapse_into::<8>(
+        bvh,
+        &CollapseOptions::for_pack_width(PACK),
+        &mut scratch.wide,
+    )
+    .is_ok()
+}
+
+/// Makes node `index` of `nodes` over `boxes[lo..hi]`, whose union is `bounds`: a leaf of at
+/// most one pack when that is no dearer than the best cut (SAH with unit costs), else the
+/// best cut in order, recursively.
+#[allow(clippy::too_many_arguments)]
+fn subdivide(
+    boxes: &[SimdBox],
+    suffix_area: &mut [f32],
+    nodes: &mut Vec<Bvh2Node>,
+    index: usize,
+    lo: usize,
+    hi: usize,
+    bounds: SimdBox,
+) {
+    let count = hi - lo;
+    let leaf = Bvh2Node::leaf(bounds.to_aabb(), lo as u32, count as u32);
+    if count == 1 {
+        nodes[index] = leaf;
+        return;
     }
-    let mut bvh = Bvh2 {
-        nodes: Vec::with_capacity(2 * ids.len().div_ceil(PACK)),
-        prim_indices: (0..ids.len() as u32).collect(),
+    let mut acc = SimdBox::empty();
+    for i in (lo + 1..hi).rev() {
+        acc = acc.union(boxes[i]);
+        suffix_area[i] = acc.half_area();
+    }
+    let (mut best, mut best_cost) = (lo + count / 2, f32::INFINITY);
+    let mut acc = SimdBox::empty();
+    for i in lo + 1..hi {
+        acc = acc.union(boxes[i - 1]);
+        let cost = acc.half_area() * (i - lo) as f32 + suffix_area[i] * (hi - i) as f32;
+        if cost < best_cost {
+            (best, best_cost) = (i, cost);
+        }
+    }
+    let area = bounds.half_area();
+    let split_cost = if area > 0.0 {
+        1.0 + best_cost / area
+    } else {
+        f32::INFINITY
     };
-    bvh.nodes.push(Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
-    split(&mut bvh, boxes, ids, 0, 0, ids.len());
-    match collapse::<8>(&bvh, &CollapseOptions::for_pack_width(PACK)) {
-        Ok(w) => (w.nodes, w.pack_prims),
-        // Unreachable for at most `MAX_CLUSTER_SIZE` triangles; the fixed shape always fits.
-        Err(_) => fixed_inner(boxes, ids),
+    if count <= PACK && count as f32 <= split_cost {
+        nodes[index] = leaf;
+        return;
+    }
+    let union = |r: &[SimdBox]| r.iter().fold(SimdBox::empty(), |b, x| b.union(*x));
+    let (left, right) = (union(&boxes[lo..best]), union(&boxes[best..hi]));
+    let first = nodes.len();
+    nodes[index] = Bvh2Node::internal(bounds.to_aabb(), first as u32);
+    nodes.extend([leaf; 2]); // placeholders for the two children
+    subdivide(boxes, suffix_area, nodes, first, lo, best, left);
+    subdivide(boxes, suffix_area, nodes, first + 1, best, hi, right);
+}
+
+/// The inner trees of a run of consecutive clusters, one after another: their nodes, their
+/// pack slots (the caller's triangle ids, `u32::MAX` for padding, `PACK` per pack) and each
+/// cluster's node and pack counts.
+#[derive(Default)]
+struct InnerRun {
+    nodes: Vec<WideNode<8>>,
+    slots: Vec<u32>,
+    /// Per cluster: nodes, packs.
+    counts: Vec<(u32, u32)>,
+}
+
+impl InnerRun {
+    /// Appends a cluster of triangles `ids` whose inner tree is `nodes` with cluster-local
+    /// slots `local`.
+    fn push(&mut self, ids: &[u32], nodes: &[WideNode<8>], local: &[u32]) {
+        self.nodes.extend_from_slice(nodes);
+        self.slots.extend(
+            local
+                .iter()
+                .map(|&i| if i == u32::MAX { i } else { ids[i as usize] }),
+        );
+        self.counts
+            .push((nodes.len() as u32, (local.len() / PACK) as u32));
     }
 }
 
-/// Splits `all` into consecutive slices of the given lengths.
-fn split_lengths<T>(mut all: &mut [T], lengths: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
-    let mut out = Vec::new();
-    for n in lengths {
-        let (a, b) = std::mem::take(&mut all).split_at_mut(n);
-        out.push(a);
-        all = b;
+/// The inner trees of the clusters `order[0], order[1], …` of `part` (SAH-collapsed, or of
+/// the fixed shape when `fixed`), in parallel: runs of consecutive clusters, each run into its
+/// own buffers.
+fn inner_runs(boxes: &[Aabb], part: &Partitioning, order: &[u32], fixed: bool) -> Vec<InnerRun> {
+    const CLUSTERS_PER_TASK: usize = 64;
+    order
+        .par_chunks(CLUSTERS_PER_TASK)
+        .map_init(InnerScratch::default, |scratch, chunk| {
+            let mut run = InnerRun::default();
+            for &c in chunk {
+                let ids = part.cluster(c as usize);
+                if !fixed && sah_inner(scratch, boxes, ids) {
+                    run.push(ids, &scratch.wide.nodes, &scratch.wide.pack_prims);
+                } else {
+                    let (nodes, local) = fixed_inner(boxes, ids);
+                    run.push(ids, &nodes, &local);
+                }
+            }
+            run
+        })
+        .collect()
+}
+
+/// The in-core form that rays walk: `top` (a BVH8 whose leaf `ChildRef::leaf(k, 1)` is the
+/// cluster `order[k]` of `part`) with each cluster's inner tree spliced in under its leaf's
+/// slot, the inner references made absolute. One walk then goes through both levels exactly as
+/// through an unclustered tree (same kernels, same batching of rays, same packets); walking
+/// each cluster's tree as a nested query instead restarted the walk, and broke the batch's
+/// interleaving of rays, at every cluster entered. Each cluster's nodes and packs are still
+/// contiguous, in `order`. `None` when the tree has more nodes or packs than child references
+/// address.
+pub(crate) fn spliced(
+    mesh: &TriangleMesh<'_>,
+    boxes: &[Aabb],
+    part: &Partitioning,
+    order: &[u32],
+    fixed: bool,
+    top: &WideBvh<8>,
+) -> Option<WideTriangles<8, PACK>> {
+    let runs = inner_runs(boxes, part, order, fixed);
+    let base = top.nodes.len();
+    // Each cluster's first node and first pack in the spliced arrays, and its bounds.
+    let mut firsts = Vec::with_capacity(order.len());
+    let (mut node_total, mut pack_total) = (base, 0usize);
+    for run in &runs {
+        let mut root = 0;
+        for &(nodes, packs) in &run.counts {
+            let n = &run.nodes[root];
+            let bounds = (0..8)
+                .filter(|&s| n.children[s] != ChildRef::EMPTY)
+                .fold(Aabb::EMPTY, |b, s| b.union(n.child_bounds(s)));
+            firsts.push((node_total as u32, pack_total as u32, bounds));
+            root += nodes as usize;
+            node_total += nodes as usize;
+            pack_total += packs as usize;
+        }
     }
-    out
+    // A leaf of the top tree holds one cluster, except where its builder could not split
+    // (clusters with identical boxes, or the depth limit): such a leaf gets nodes of its own
+    // over its clusters' roots, after all the clusters' nodes.
+    let mut extra = Vec::new();
+    let mut top_nodes = top.nodes.clone();
+    for n in &mut top_nodes {
+        for r in n.children.iter_mut().filter(|r| **r != ChildRef::EMPTY) {
+            if r.is_leaf() {
+                let (k, count) = r.packs();
+                *r = group_clusters(&firsts, k, k + count, node_total, &mut extra);
+            }
+        }
+    }
+    if node_total + extra.len() > ChildRef::MAX_NODES as usize
+        || pack_total >= ChildRef::MAX_PACKS as usize
+    {
+        return None;
+    }
+    let mut nodes: Vec<WideNode<8>> = crate::memory::huge_vec(node_total + extra.len());
+    nodes.extend_from_slice(&top_nodes);
+    let mut pack_prims = crate::memory::huge_vec(pack_total * PACK);
+    let mut k = 0;
+    for run in &runs {
+        let mut own = run.nodes.as_slice();
+        for &(count, _) in &run.counts {
+            let (node_base, pack_base, _) = firsts[k];
+            k += 1;
+            let (mine, rest) = own.split_at(count as usize);
+            own = rest;
+            nodes.extend(mine.iter().map(|n| {
+                let mut n = *n;
+                for r in n.children.iter_mut().filter(|r| **r != ChildRef::EMPTY) {
+                    *r = if r.is_leaf() {
+                        let (first, count) = r.packs();
+                        ChildRef::leaf(pack_base + first as u32, count as u32)
+                    } else {
+                        ChildRef::node(node_base + r.index() as u32)
+                    };
+                }
+                n
+            }));
+        }
+        pack_prims.extend_from_slice(&run.slots);
+    }
+    drop(runs);
+    nodes.extend_from_slice(&extra);
+    let mut packs = Vec::new();
+    write_packs(mesh, &pack_prims, &mut packs);
+    Some(WideTriangles {
+        tree: WideBvh {
+            nodes,
+            pack_width: PACK,
+            pack_prims,
+            bounds: top.bounds,
+        },
+        packs,
+    })
+}
+
+/// The reference that a top-tree leaf of clusters `lo..hi` becomes: the root of its one
+/// cluster, or a node (appended to `extra`, whose first entry will be node `extra_base`) over
+/// up to 8 groups of them. `firsts[k]` holds cluster `k`'s root node and bounds.
+fn group_clusters(
+    firsts: &[(u32, u32, Aabb)],
+    lo: usize,
+    hi: usize,
+    extra_base: usize,
+    extra: &mut Vec<WideNode<8>>,
+) -> ChildRef {
+    if hi - lo == 1 {
+        return ChildRef::node(firsts[lo].0);
+    }
+    let me = extra.len();
+    extra.push(WideNode::EMPTY);
+    let parts = (hi - lo).min(8);
+    for j in 0..parts {
+        let (a, b) = (lo + j * (hi - lo) / parts, lo + (j + 1) * (hi - lo) / parts);
+        let bounds = firsts[a..b].iter().fold(Aabb::EMPTY, |x, f| x.union(f.2));
+        let child = group_clusters(firsts, a, b, extra_base, extra);
+        extra[me].set_child(j, &bounds, child);
+    }
+    ChildRef::node((extra_base + me) as u32)
 }
 
 impl ClusterSet {
     /// The clusters `order[0], order[1], …` of `part`, over `mesh`'s triangles with boxes
     /// `boxes`; `cluster_boxes[c]` is the bounds of cluster `c` of `part`. Inner trees are
     /// SAH-collapsed, or of the fixed shape when `fixed` (whose size is known in advance: the
-    /// page mode). In parallel: the inner trees first, then every cluster's nodes and packs
-    /// straight into the shared arrays.
+    /// page mode). In parallel: the inner trees of runs of clusters, then every pack written
+    /// once.
     pub fn build(
         mesh: &TriangleMesh<'_>,
         boxes: &[Aabb],
@@ -195,23 +422,11 @@ impl ClusterSet {
         order: &[u32],
         fixed: bool,
     ) -> Self {
-        let inner: Vec<Inner> = order
-            .par_iter()
-            .with_min_len(16)
-            .map(|&c| {
-                let ids = part.cluster(c as usize);
-                if fixed {
-                    fixed_inner(boxes, ids)
-                } else {
-                    sah_inner(boxes, ids)
-                }
-            })
-            .collect();
+        let runs = inner_runs(boxes, part, order, fixed);
         let mut clusters = Vec::with_capacity(order.len());
         let (mut node_total, mut pack_total) = (0u32, 0u32);
-        for (&c, (nodes, slots)) in order.iter().zip(&inner) {
-            let node_count = nodes.len() as u32;
-            let pack_count = (slots.len() / PACK) as u32;
+        let counts = runs.iter().flat_map(|r| r.counts.iter());
+        for (&c, &(node_count, pack_count)) in order.iter().zip(counts) {
             clusters.push(Cluster {
                 bounds: cluster_boxes[c as usize],
                 first_node: node_total,
@@ -224,31 +439,14 @@ impl ClusterSet {
             pack_total += pack_count;
         }
         let mut nodes = crate::memory::huge_vec(node_total as usize);
-        nodes.resize(node_total as usize, WideNode::EMPTY);
-        let mut packs = crate::memory::huge_vec(pack_total as usize);
-        packs.resize(pack_total as usize, TrianglePack::new(&[], &[]));
-        let node_slices = split_lengths(&mut nodes, clusters.iter().map(|c| c.node_count as usize));
-        let pack_slices = split_lengths(&mut packs, clusters.iter().map(|c| c.pack_count as usize));
-        order
-            .par_iter()
-            .zip(inner)
-            .zip(node_slices)
-            .zip(pack_slices)
-            .with_min_len(16)
-            .for_each(|(((&c, (inner_nodes, slots)), n), p)| {
-                let ids = part.cluster(c as usize);
-                n.copy_from_slice(&inner_nodes);
-                for (pack, chunk) in p.iter_mut().zip(slots.chunks(PACK)) {
-                    let len = chunk.iter().take_while(|&&i| i != u32::MAX).count();
-                    let mut tris = [[Vec3::ZERO; 3]; PACK];
-                    let mut prims = [0u32; PACK];
-                    for k in 0..len {
-                        prims[k] = ids[chunk[k] as usize];
-                        tris[k] = mesh.triangle(prims[k] as usize);
-                    }
-                    *pack = TrianglePack::new(&tris[..len], &prims[..len]);
-                }
-            });
+        let mut slots = crate::memory::huge_vec(pack_total as usize * PACK);
+        for run in &runs {
+            nodes.extend_from_slice(&run.nodes);
+            slots.extend_from_slice(&run.slots);
+        }
+        drop(runs);
+        let mut packs = Vec::new();
+        write_packs(mesh, &slots, &mut packs);
         ClusterSet {
             clusters,
             nodes,

@@ -128,14 +128,6 @@ impl<B: Float> WideTraversal<B> {
         self.sp = 0;
     }
 
-    /// Starts the same ray over from the root, in place: for walking several trees (such as
-    /// the small ones inside clusters) with one ray prepared once.
-    #[inline(always)]
-    pub(crate) fn rewind(&mut self) {
-        self.start_at(ChildRef::node(0));
-        self.sp = 0;
-    }
-
     /// Visits the current node (testing its children's boxes and choosing the next) or leaf
     /// (handing it to `query`). Returns false when the walk is over: nothing is left that
     /// could hold a closer hit, or, for an any-hit query, a hit was found. `nodes` must not be

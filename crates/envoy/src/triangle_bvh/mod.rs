@@ -249,7 +249,7 @@ impl TriangleBvh {
             Storage::Bvh4(w) => Some(w.tree.stats()),
             Storage::Bvh8(w) => Some(w.tree.stats()),
             Storage::Bvh8q(w) => Some(w.stats.clone()),
-            Storage::Clustered(c) => Some(c.tree.stats()),
+            Storage::Clustered(c) => Some(c.traced.tree.stats()),
         }
     }
 
@@ -276,7 +276,7 @@ impl TriangleBvh {
     /// many leaves reference it.
     pub fn triangle_count(&self) -> usize {
         match &self.storage {
-            Storage::Clustered(c) => c.set.triangle_count(),
+            Storage::Clustered(c) => c.triangles,
             _ => self.triangles,
         }
     }
@@ -388,8 +388,10 @@ impl TriangleBvh {
     where
         C: Counters + Default + Send + IntoStats,
     {
-        let Storage::Bvh8(w) = &self.storage else {
-            return self.batch::<ANY, C>(rays, hits);
+        let w = match &self.storage {
+            Storage::Bvh8(w) => w,
+            Storage::Clustered(c) => &c.traced,
+            _ => return self.batch::<ANY, C>(rays, hits),
         };
         assert_eq!(rays.len(), hits.len(), "one hit slot per ray");
         rays.par_chunks(RAYS_PER_TASK)
@@ -448,7 +450,9 @@ impl TriangleBvh {
             Storage::Bvh4(w) => w.query_chunk::<ANY, C>(self.isa, rays, hits, counters),
             Storage::Bvh8(w) => w.query_chunk::<ANY, C>(self.isa, rays, hits, counters),
             Storage::Bvh8q(w) => w.query_chunk::<ANY, C>(self.isa, rays, hits, counters),
-            Storage::Clustered(c) => c.query_chunk::<ANY, C>(self.isa, rays, hits, counters),
+            Storage::Clustered(c) => c
+                .traced
+                .query_chunk::<ANY, C>(self.isa, rays, hits, counters),
         }
     }
 

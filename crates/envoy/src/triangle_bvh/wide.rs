@@ -69,29 +69,7 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
             count * P,
             "packs are padded to P ids"
         );
-        reserve_huge(&mut self.packs, count);
-        // Each pack is written straight into its slot: collecting through an iterator moved
-        // every 192-byte pack once more (measured on the 1M sphere, one thread, warm: 38 → 29
-        // ms for the packs).
-        let slots = &mut self.packs.spare_capacity_mut()[..count];
-        const PER_TASK: usize = 1 << 10;
-        slots
-            .par_chunks_mut(PER_TASK)
-            .zip(self.tree.pack_prims.par_chunks(P * PER_TASK))
-            .for_each(|(slots, ids)| {
-                for (slot, ids) in slots.iter_mut().zip(ids.chunks_exact(P)) {
-                    let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
-                    let mut tris = [[Vec3::ZERO; 3]; P];
-                    for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
-                        *t = mesh.triangle(i as usize);
-                    }
-                    slot.write(TrianglePack::new(&tris[..n], &ids[..n]));
-                }
-            });
-        // SAFETY: `pack_prims` holds exactly `count · P` ids, so the zip above gave every one
-        // of the `count` slots its chunk of `P` ids and wrote it (`write` initialises it);
-        // `count` is within the capacity `reserve_huge` made.
-        unsafe { self.packs.set_len(count) };
+        write_packs(mesh, &self.tree.pack_prims, &mut self.packs);
         Ok(())
     }
 
@@ -100,6 +78,39 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
         std::mem::size_of_val(self.tree.nodes.as_slice())
             + std::mem::size_of_val(self.packs.as_slice())
     }
+}
+
+/// Replaces `packs` with one pack per `P` ids of `slots` (each pack's ids first, then
+/// `u32::MAX` padding), holding those triangles of `mesh`, in parallel.
+pub(crate) fn write_packs<const P: usize>(
+    mesh: &TriangleMesh<'_>,
+    slots: &[u32],
+    packs: &mut Vec<TrianglePack<P>>,
+) {
+    assert_eq!(slots.len() % P, 0, "packs are padded to P ids");
+    let count = slots.len() / P;
+    reserve_huge(packs, count);
+    // Each pack is written straight into its slot: collecting through an iterator moved
+    // every 192-byte pack once more (measured on the 1M sphere, one thread, warm: 38 → 29
+    // ms for the packs).
+    const PER_TASK: usize = 1 << 10;
+    packs.spare_capacity_mut()[..count]
+        .par_chunks_mut(PER_TASK)
+        .zip(slots.par_chunks(P * PER_TASK))
+        .for_each(|(out, ids)| {
+            for (slot, ids) in out.iter_mut().zip(ids.chunks_exact(P)) {
+                let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
+                let mut tris = [[Vec3::ZERO; 3]; P];
+                for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
+                    *t = mesh.triangle(i as usize);
+                }
+                slot.write(TrianglePack::new(&tris[..n], &ids[..n]));
+            }
+        });
+    // SAFETY: `slots` holds exactly `count · P` ids, so the zip above gave every one of the
+    // `count` slots its chunk of `P` ids and wrote it (`write` initialises it); `count` is
+    // within the capacity `reserve_huge` made.
+    unsafe { packs.set_len(count) };
 }
 
 /// The compressed form of a [`WideTriangles`] (the `bvh8q` layout): the same tree and packs,

@@ -236,3 +236,37 @@ fn clustered_builds_are_the_same_on_one_and_two_threads() {
 fn mesh_bounds(mesh: &TriangleMesh<'_>) -> Aabb {
     boxes(mesh).into_iter().fold(Aabb::EMPTY, Aabb::union)
 }
+
+/// Trees over clusters trace packets too (the spliced tree is a BVH8): packets give, ray by
+/// ray, the single-ray hits bit for bit, closest and any-hit, on every instruction set.
+#[test]
+fn clustered_packets_match_single_rays() {
+    let mesh = sphere(40, 60);
+    let bounds = mesh_bounds(&mesh);
+    let mut rays = generate_rays(RayKind::Primary, &bounds, 1500, 3);
+    rays.extend(generate_rays(RayKind::Incoherent, &bounds, 500, 4));
+    let bits = |h: &Hit| [h.t.to_bits(), h.u.to_bits(), h.v.to_bits(), h.prim];
+    for partition in [Partition::Bvh, Partition::Morton, Partition::Metis] {
+        let opts = BuildOptions {
+            partition,
+            ..BuildOptions::with_builder(Builder::Lbvh)
+        };
+        let mut bvh = TriangleBvh::build(&mesh, &opts);
+        for isa in envoy::AvailableIsa::all() {
+            bvh.set_isa(isa);
+            let what = format!("{partition} {isa:?}");
+            let mut single = vec![Hit::MISS; rays.len()];
+            bvh.intersect_batch(&rays, &mut single);
+            let mut packets = vec![Hit::MISS; rays.len()];
+            bvh.intersect_packets(&rays, &mut packets);
+            for (i, (p, s)) in packets.iter().zip(&single).enumerate() {
+                assert_eq!(bits(p), bits(s), "{what}: ray {i}");
+            }
+            let mut any = vec![Hit::MISS; rays.len()];
+            bvh.intersect_any_packets(&rays, &mut any);
+            for (i, (a, s)) in any.iter().zip(&single).enumerate() {
+                assert_eq!(a.is_hit(), s.is_hit(), "{what}: any-hit ray {i}");
+            }
+        }
+    }
+}

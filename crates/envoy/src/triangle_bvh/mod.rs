@@ -359,8 +359,9 @@ impl TriangleBvh {
     /// with AVX2), SIMD over the rays of a packet: faster than [`TriangleBvh::intersect_batch`]
     /// where consecutive rays are coherent (camera rays in pixel order, shadow rays towards one
     /// light), slower where they are not. Results equal `intersect_batch`'s ray by ray (the same
-    /// `t`, triangle and barycentrics). Packets are traced in the [`Layout::Bvh8`] layout; the
-    /// other layouts trace the rays one by one. Runs in parallel on the current rayon pool;
+    /// `t`, triangle and barycentrics). Packets are traced in the [`Layout::Bvh8`] layout and
+    /// over clusters (whose traced form is a BVH8); the other layouts trace the rays one by
+    /// one. Runs in parallel on the current rayon pool;
     /// panics if the slices differ in length.
     pub fn intersect_packets(&self, rays: &[Ray], hits: &mut [Hit]) {
         self.packet_batch::<false, ()>(rays, hits);

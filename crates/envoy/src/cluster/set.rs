@@ -9,7 +9,7 @@
 //! * **SAH-collapsed** (the default): top-down SAH cuts of the cluster's triangles *in that
 //!   order* (a sweep over prefix and suffix boxes finds each node's best cut among its `n − 1`
 //!   positions; no sorting), collapsed to 8-wide nodes and leaves of one to four packs by the
-//!   SAH dynamic programme of [`crate::bvh::collapse`] (as the unclustered layouts are). Before,
+//!   SAH dynamic programme of [`crate::bvh::collapse()`] (as the unclustered layouts are). Before,
 //!   the list was halved in whole packs regardless of the boxes: on the 1M sphere a ray
 //!   tested 2.7 triangles per primary ray in `bvh` clusters of 64, now 1.5, as many as in the
 //!   unclustered SAH tree;
@@ -152,7 +152,7 @@ struct InnerScratch {
 /// triangles *in the partitioner's order* (a spatially coherent order: the Z-curve, or a
 /// BVH's leaf order), each node cut where the surface area heuristic says among its `n − 1`
 /// positions in that order (one sweep over prefix and suffix boxes, no sorting), then
-/// collapsed to 8-wide nodes and leaves of one to four packs by [`crate::bvh::collapse`]'s
+/// collapsed to 8-wide nodes and leaves of one to four packs by [`crate::bvh::collapse()`]'s
 /// SAH dynamic programme, as the unclustered layouts are. Its pack slots hold cluster-local
 /// indices. False (nothing written) if the collapse fails, which at most `MAX_CLUSTER_SIZE`
 /// triangles cannot make it do.

@@ -311,7 +311,7 @@ impl ClusteredTriangles {
             top,
             partition_ms,
         );
-        let traced = set::spliced(mesh, boxes, &part, &tree.pack_prims, fixed, &tree)?;
+        let traced = set::spliced(mesh, boxes, &part, &cluster_boxes, fixed, &tree)?;
         Some(Self {
             traced,
             triangles,

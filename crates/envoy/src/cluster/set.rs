@@ -213,13 +213,14 @@ fn subdivide(
         acc = acc.union(boxes[i]);
         suffix_area[i] = acc.half_area();
     }
-    let (mut best, mut best_cost) = (lo + count / 2, f32::INFINITY);
+    // `count ≥ 2`, so the loop runs and, the boxes being finite, sets `left` at least once.
+    let (mut best, mut best_cost, mut left) = (lo + count / 2, f32::INFINITY, SimdBox::empty());
     let mut acc = SimdBox::empty();
     for i in lo + 1..hi {
         acc = acc.union(boxes[i - 1]);
         let cost = acc.half_area() * (i - lo) as f32 + suffix_area[i] * (hi - i) as f32;
         if cost < best_cost {
-            (best, best_cost) = (i, cost);
+            (best, best_cost, left) = (i, cost, acc);
         }
     }
     let area = bounds.half_area();
@@ -232,8 +233,9 @@ fn subdivide(
         nodes[index] = leaf;
         return;
     }
-    let union = |r: &[SimdBox]| r.iter().fold(SimdBox::empty(), |b, x| b.union(*x));
-    let (left, right) = (union(&boxes[lo..best]), union(&boxes[best..hi]));
+    let right = boxes[best..hi]
+        .iter()
+        .fold(SimdBox::empty(), |b, x| b.union(*x));
     let first = nodes.len();
     nodes[index] = Bvh2Node::internal(bounds.to_aabb(), first as u32);
     nodes.extend([leaf; 2]); // placeholders for the two children
@@ -291,59 +293,58 @@ fn inner_runs(boxes: &[Aabb], part: &Partitioning, order: &[u32], fixed: bool) -
 }
 
 /// The in-core form that rays walk: `top` (a BVH8 whose leaf `ChildRef::leaf(k, 1)` is the
-/// cluster `order[k]` of `part`) with each cluster's inner tree spliced in under its leaf's
+/// cluster `top.pack_prims[k]` of `part`, whose bounds are `cluster_boxes`) with each
+/// cluster's inner tree spliced in under its leaf's
 /// slot, the inner references made absolute. One walk then goes through both levels exactly as
 /// through an unclustered tree (same kernels, same batching of rays, same packets); walking
 /// each cluster's tree as a nested query instead restarted the walk, and broke the batch's
 /// interleaving of rays, at every cluster entered. Each cluster's nodes and packs are still
-/// contiguous, in `order`. `None` when the tree has more nodes or packs than child references
-/// address.
+/// contiguous, in the top tree's leaf order. `None` when the tree has more nodes or packs
+/// than child references address.
 pub(crate) fn spliced(
     mesh: &TriangleMesh<'_>,
     boxes: &[Aabb],
     part: &Partitioning,
-    order: &[u32],
+    cluster_boxes: &[Aabb],
     fixed: bool,
     top: &WideBvh<8>,
 ) -> Option<WideTriangles<8, PACK>> {
+    let order = &top.pack_prims;
     let runs = inner_runs(boxes, part, order, fixed);
-    let base = top.nodes.len();
-    // Each cluster's first node and first pack in the spliced arrays, and its bounds.
+    // Each cluster's first node and first pack in the spliced arrays (the top tree's nodes
+    // first), and its bounds.
     let mut firsts = Vec::with_capacity(order.len());
-    let (mut node_total, mut pack_total) = (base, 0usize);
-    for run in &runs {
-        let mut root = 0;
-        for &(nodes, packs) in &run.counts {
-            let n = &run.nodes[root];
-            let bounds = (0..8)
-                .filter(|&s| n.children[s] != ChildRef::EMPTY)
-                .fold(Aabb::EMPTY, |b, s| b.union(n.child_bounds(s)));
-            firsts.push((node_total as u32, pack_total as u32, bounds));
-            root += nodes as usize;
-            node_total += nodes as usize;
-            pack_total += packs as usize;
-        }
+    let (mut node_total, mut pack_total) = (top.nodes.len(), 0usize);
+    let counts = runs.iter().flat_map(|r| r.counts.iter());
+    for (&c, &(nodes, packs)) in order.iter().zip(counts) {
+        firsts.push((
+            node_total as u32,
+            pack_total as u32,
+            cluster_boxes[c as usize],
+        ));
+        node_total += nodes as usize;
+        pack_total += packs as usize;
     }
     // A leaf of the top tree holds one cluster, except where its builder could not split
     // (clusters with identical boxes, or the depth limit): such a leaf gets nodes of its own
     // over its clusters' roots, after all the clusters' nodes.
+    let mut nodes: Vec<WideNode<8>> = crate::memory::huge_vec(node_total);
     let mut extra = Vec::new();
-    let mut top_nodes = top.nodes.clone();
-    for n in &mut top_nodes {
+    for n in &top.nodes {
+        let mut n = *n;
         for r in n.children.iter_mut().filter(|r| **r != ChildRef::EMPTY) {
             if r.is_leaf() {
                 let (k, count) = r.packs();
                 *r = group_clusters(&firsts, k, k + count, node_total, &mut extra);
             }
         }
+        nodes.push(n);
     }
     if node_total + extra.len() > ChildRef::MAX_NODES as usize
         || pack_total >= ChildRef::MAX_PACKS as usize
     {
         return None;
     }
-    let mut nodes: Vec<WideNode<8>> = crate::memory::huge_vec(node_total + extra.len());
-    nodes.extend_from_slice(&top_nodes);
     let mut pack_prims = crate::memory::huge_vec(pack_total * PACK);
     let mut k = 0;
     for run in &runs {

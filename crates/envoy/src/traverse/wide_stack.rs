@@ -9,8 +9,9 @@
 //! with no stack traffic; two → push the farther, descend into the nearer; more → push them
 //! all, sort those few entries by distance (nearest on top) and pop the nearest. Any-hit
 //! queries descend into the farther of two and leave three or more unsorted (see
-//! [`WideTraversal::step`]). Popped entries farther than the closest hit so far are dropped. Leaves are handed to the [`LeafQuery`]
-//! (triangle packs, tested in SIMD by the caller's kernel).
+//! [`WideTraversal::step`]). Popped entries farther than the closest hit so far are dropped.
+//! Leaves are handed to the [`LeafQuery`] (triangle packs, tested in SIMD by the caller's
+//! kernel).
 //!
 //! The box test is the conservative one of the binary traversal ([`super::bvh2_stack`]):
 //! `(plane − origin) · (1/dir)`, widened by `2γ(3)` relative, so rounding never culls a box the
@@ -292,8 +293,8 @@ fn slab<B: Float<Array = [f32; W]>, const W: usize, N: WideNodeRead<W>>(
 }
 
 /// Walks the wide tree `nodes` with `ray`, calling `query.leaf(first_pack, pack_count)` for each
-/// leaf reached (nearest first for closest-hit queries). `proof` is any value of `B` (see [`WideTraversal::new`]). The
-/// ray must be valid ([`Ray::is_valid`]).
+/// leaf reached (nearest first for closest-hit queries). `proof` is any value of `B` (see
+/// [`WideTraversal::new`]). The ray must be valid ([`Ray::is_valid`]).
 #[inline(always)]
 pub(crate) fn traverse_wide<B, const W: usize, N, Q, C>(
     proof: B,

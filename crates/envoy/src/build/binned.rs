@@ -549,6 +549,10 @@ fn partition(
     let mut centres = [SimdBox::empty(); 2];
     // Hoare-style in-place partition (unstable, deterministic). Each primitive is classified
     // once or twice; its centre joins its side's centre bounds each time (a min is idempotent).
+    // Its side branches are data-dependent, but a branch-free Lomuto partition (every
+    // primitive swapped with the boundary, centres joined by masked minimums) measured worse:
+    // 79.7M → 160.8M instructions in this function for 410K → 10K mispredicted branches
+    // (callgrind with branch simulation, tree of a 160K-triangle sphere).
     let mut goes_left = |b: &SimdBox| {
         let c = b.centre2();
         let left = binner.bin(c, axis) < bin;

@@ -38,6 +38,13 @@ pub const TREELET_LEAVES: usize = 7;
 /// Restructuring passes over the tree. The paper makes 3; on the 1M-triangle sphere the SAH
 /// cost was +4.2% over binned's after 1 pass, +2.7% after 2, +2.3% after 3, each pass about
 /// as long as the first, so 2 it is.
+///
+/// Fewer treelets trade quality for time (1M sphere, one thread, tree from boxes, single
+/// runs; SAH cost against binned's 47.30): treelet roots from 7 primitives up, 1 / 2 passes:
+/// 49.20 in 916 ms / 48.49 in 1330 ms; from 32 up: 50.50 in 494 ms / 49.97 in 764 ms; from 128
+/// up: 51.40 in 354 ms / 51.00 in 368 ms. At 128 and 1 pass the treelets are 7% of the build's
+/// `perf` samples and the relayout passes around them (the leaf collapse, `leaf_collapse.rs`)
+/// 30%.
 pub const PASSES: usize = 2;
 /// Smallest subtree, in primitives, whose root is a treelet root (smaller ones are left to the
 /// leaf collapse).

@@ -36,6 +36,14 @@
 //! a binary leaf as a child needs only 7 of the 28 terms (one branch on the children's leaf
 //! counts picks the loop): the same table, 22% fewer DP instructions for 9% more mispredicted
 //! branches (callgrind with branch simulation, LBVH of a 160K-triangle sphere).
+//!
+//! The emission stays serial. On the 2-core EPYC (LBVH of the 1M sphere, warm) it takes about
+//! as long as the DP (28–31 ms each on one thread; the DP halves on two, the emission does
+//! not); most of its samples (`perf`) sit on loads of binary nodes. Emitting in parallel
+//! in place, each wide subtree into a region the DP had sized (wide nodes and packs per slot
+//! count carried up with the costs), gave the same trees bit for bit and halved the emission
+//! on two threads (16 ms), but the larger per-node state slowed the DP from about 30 to 42 ms,
+//! so the collapse was slower on one thread (54 → 73 ms) and no faster on two.
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};

@@ -60,7 +60,8 @@ struct Packet<'a, C: Float, L: Float, const P: usize, const ANY: bool> {
     /// Per lane: the hit triangle (`u32::MAX`: none yet) and its place in leaf order.
     prim: C::Index,
     key: C::Index,
-    /// Each valid ray prepared for the pack kernel (single-lane tests and single-ray walks).
+    /// Valid rays prepared for the pack kernel (single-lane tests, single-ray walks and the
+    /// packet kernel's frame), each when first needed ([`Packet::prepare`]).
     prepared: [Option<PreparedRay>; 16],
     _pack_lanes: std::marker::PhantomData<L>,
 }
@@ -70,12 +71,25 @@ where
     C: Float,
     L: Float<Array = [f32; P]>,
 {
-    /// Lane `i`'s state as a single-ray leaf query.
+    /// Lane `i`'s ray prepared for the pack kernel (`i` a valid lane), made on first use: as
+    /// for single rays, most camera rays of a scene with background never reach a leaf, and
+    /// for them the watertight set-up (divisions, the axis permutation) would be made for
+    /// nothing.
     #[inline(always)]
-    fn lane_query(&self, i: usize) -> PackQuery<'a, L, P, ANY> {
-        let prepared = self.prepared[i]
-            .as_ref()
-            .expect("an active lane holds a valid ray");
+    fn prepare(&mut self, i: usize) -> PreparedRay {
+        if let Some(prepared) = self.prepared[i] {
+            return prepared;
+        }
+        let r = &self.rays[i];
+        let prepared = PreparedRay::new(r.origin, r.dir, r.tmin);
+        self.prepared[i] = Some(prepared);
+        prepared
+    }
+
+    /// Lane `i`'s state as a single-ray leaf query (`i` a valid lane).
+    #[inline(always)]
+    fn lane_query(&mut self, i: usize) -> PackQuery<'a, L, P, ANY> {
+        let prepared = &self.prepare(i);
         let tmax = self.packet.tmax.extract(i);
         let hit = self.has_hit(i).then(|| PackHit {
             t: tmax,
@@ -214,24 +228,42 @@ pub(super) fn trace_packet<B, C, L, const P: usize, const ANY: bool, Cn>(
         _pack_lanes: std::marker::PhantomData,
     };
     p.prim.as_mut().fill(u32::MAX);
-    let mut octants = [0u64; 8];
-    let mut singles = 0u64;
-    for (i, r) in rays.iter().enumerate() {
+    for _ in rays {
         counters.ray_traced();
-        if !r.is_valid() || nodes.is_empty() {
-            continue;
-        }
-        p.prepared[i] = Some(PreparedRay::new(r.origin, r.dir, r.tmin));
-        if r.tmin < 0.0 {
-            singles |= 1 << i;
-        } else {
-            let inv = r.dir.recip();
-            let o = inv.x.is_sign_negative() as usize
-                | (inv.y.is_sign_negative() as usize) << 1
-                | (inv.z.is_sign_negative() as usize) << 2;
-            octants[o] |= 1 << i;
-        }
     }
+    let valid = if nodes.is_empty() {
+        0
+    } else {
+        valid_lanes(&p.packet) & ((1u64 << rays.len()) - 1)
+    };
+    debug_assert_eq!(
+        valid,
+        rays.iter()
+            .enumerate()
+            .filter(|(_, r)| r.is_valid() && !nodes.is_empty())
+            .fold(0, |m, (i, _)| m | 1 << i)
+    );
+    // Lanes with `tmin < 0` go alone; the others by the octant of their direction, read off
+    // the signs of the reciprocals (`1/±0 = ±∞` keeps the zero's sign; valid rays have no NaN).
+    let zero = proof.splat_like(0.0);
+    let mut singles = p.packet.tmin.simd_lt(zero).bitmask() & valid;
+    let rest = valid & !singles;
+    let inv = &p.packet.inv_dir;
+    let negative = [
+        inv.x.simd_lt(zero).bitmask(),
+        inv.y.simd_lt(zero).bitmask(),
+        inv.z.simd_lt(zero).bitmask(),
+    ];
+    let octants: [u64; 8] = std::array::from_fn(|o| {
+        let side = |a: usize| {
+            if o >> a & 1 == 1 {
+                negative[a]
+            } else {
+                !negative[a]
+            }
+        };
+        rest & side(0) & side(1) & side(2)
+    });
     for (o, &lanes) in octants.iter().enumerate() {
         if lanes.count_ones() as usize <= min_group(C::WIDTH) {
             singles |= lanes;
@@ -249,13 +281,17 @@ pub(super) fn trace_packet<B, C, L, const P: usize, const ANY: bool, Cn>(
         while walk.step(nodes, &mut q, counters, &mut stack) {}
         p.store_lane(i, &q);
     }
+    // Each vector stored once, then read lane by lane.
+    let (t, u, v) = (p.packet.tmax.to_array(), p.u.to_array(), p.v.to_array());
+    let (t, u, v) = (t.as_ref(), u.as_ref(), v.as_ref());
+    let prim = p.prim.as_ref();
     for (i, hit) in hits.iter_mut().enumerate() {
-        *hit = if p.has_hit(i) {
+        *hit = if prim[i] != u32::MAX {
             Hit {
-                t: p.packet.tmax.extract(i),
-                prim: p.prim.as_ref()[i],
-                u: p.u.extract(i),
-                v: p.v.extract(i),
+                t: t[i],
+                prim: prim[i],
+                u: u[i],
+                v: v[i],
             }
         } else {
             Hit::MISS
@@ -263,40 +299,55 @@ pub(super) fn trace_packet<B, C, L, const P: usize, const ANY: bool, Cn>(
     }
 }
 
+/// The lanes of `packet` that hold a valid ray, [`Ray::is_valid`] in SIMD: finite origin,
+/// finite non-zero direction, `tmin ≤ tmax` (neither NaN).
+#[inline(always)]
+fn valid_lanes<C: Float>(packet: &RayPacket<C>) -> u64 {
+    let (o, d) = (&packet.origin, &packet.dir);
+    let zero = o.x.splat_like(0.0);
+    let finite = finite(o.x) & finite(o.y) & finite(o.z) & finite(d.x) & finite(d.y) & finite(d.z);
+    let nonzero = !(d.x.simd_eq(zero) & d.y.simd_eq(zero) & d.z.simd_eq(zero));
+    let span = packet.tmin.simd_le(packet.tmax) & packet.tmax.simd_eq(packet.tmax);
+    (finite & nonzero & span).bitmask()
+}
+
+/// Lanes neither infinite nor NaN.
+#[inline(always)]
+fn finite<C: Float>(x: C) -> C::Mask {
+    x.simd_lt(x.splat_like(f32::INFINITY)) & x.simd_gt(x.splat_like(f32::NEG_INFINITY))
+}
+
 /// The packet of `rays` (at most `C::WIDTH`), every lane inactive (groups choose their lanes):
-/// [`RayPacket::new`]'s fields, transposed with plain loops.
+/// [`RayPacket::new`]'s fields, transposed with plain loops. The reciprocal directions are one
+/// vector division (the same IEEE quotient per lane as the scalar one).
 #[inline(always)]
 fn transpose<C: Float>(proof: C, rays: &[Ray]) -> RayPacket<C> {
     let zero = proof.to_array();
-    let mut cols = [zero; 11];
+    let mut cols = [zero; 8];
     for (i, r) in rays.iter().enumerate() {
-        let inv = r.dir.recip();
         let v = [
-            r.origin.x, r.origin.y, r.origin.z, r.dir.x, r.dir.y, r.dir.z, inv.x, inv.y, inv.z,
-            r.tmin, r.tmax,
+            r.origin.x, r.origin.y, r.origin.z, r.dir.x, r.dir.y, r.dir.z, r.tmin, r.tmax,
         ];
         for (c, x) in cols.iter_mut().zip(v) {
             c.as_mut()[i] = x;
         }
     }
+    let dir = Vec3::new(
+        proof.load_array_like(&cols[3]),
+        proof.load_array_like(&cols[4]),
+        proof.load_array_like(&cols[5]),
+    );
+    let one = proof.splat_like(1.0);
     RayPacket {
         origin: Vec3::new(
             proof.load_array_like(&cols[0]),
             proof.load_array_like(&cols[1]),
             proof.load_array_like(&cols[2]),
         ),
-        dir: Vec3::new(
-            proof.load_array_like(&cols[3]),
-            proof.load_array_like(&cols[4]),
-            proof.load_array_like(&cols[5]),
-        ),
-        inv_dir: Vec3::new(
-            proof.load_array_like(&cols[6]),
-            proof.load_array_like(&cols[7]),
-            proof.load_array_like(&cols[8]),
-        ),
-        tmin: proof.load_array_like(&cols[9]),
-        tmax: proof.load_array_like(&cols[10]),
+        dir,
+        inv_dir: Vec3::new(one / dir.x, one / dir.y, one / dir.z),
+        tmin: proof.load_array_like(&cols[6]),
+        tmax: proof.load_array_like(&cols[7]),
         active: C::Mask::from_bitmask(0),
     }
 }
@@ -339,7 +390,11 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
 {
     let proof = p.packet.tmin;
     let ns = [octant & 1, octant >> 1 & 1, octant >> 2 & 1];
-    let frame = WatertightPacket::<C>::from_prepared(&p.prepared[..p.rays.len()], lanes);
+    // The packet kernel's watertight frame over the group's lanes, made when the group first
+    // reaches a leaf with enough lanes for it (`None` inside: the lanes' axis permutations
+    // differ, so each lane tests leaves on its own).
+    let group = lanes;
+    let mut frame: Option<Option<WatertightPacket<C>>> = None;
     // The slack folded into the reciprocals (every lane here has `tmin ≥ 0`; see the
     // single-ray walk).
     let inv = [p.packet.inv_dir.x, p.packet.inv_dir.y, p.packet.inv_dir.z];
@@ -376,8 +431,21 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
         if cur.is_leaf() {
             let (first, count) = cur.packs();
             let (first, count) = (first as u32, count as u32);
+            let as_packet = n_active > max_single_leaf_lanes(C::WIDTH);
+            if as_packet && frame.is_none() {
+                let mut l = group;
+                while l != 0 {
+                    let i = l.trailing_zeros() as usize;
+                    l &= l - 1;
+                    p.prepare(i);
+                }
+                frame = Some(WatertightPacket::<C>::from_prepared(
+                    &p.prepared[..p.rays.len()],
+                    group,
+                ));
+            }
             match &frame {
-                Some(f) if n_active > max_single_leaf_lanes(C::WIDTH) => {
+                Some(Some(f)) if as_packet => {
                     let hit = p.leaf_packet(cur_lanes, f, first, count, counters);
                     if ANY {
                         lanes &= !hit;

@@ -51,11 +51,15 @@ impl Ray {
     /// `tmin ≤ tmax` (neither NaN). Queries test this first and report a miss otherwise.
     #[inline]
     pub fn is_valid(&self) -> bool {
-        self.origin.is_finite()
-            && self.dir.is_finite()
-            && self.dir != Vec3::ZERO
-            && self.tmin <= self.tmax
-            && !self.tmax.is_nan()
+        // Every term evaluated and combined with `&`: no branch per term (every query starts
+        // here, and the terms are almost always true). `|x| < ∞` is false for NaN and ±∞, and
+        // `tmin ≤ tmax` is false when either is NaN.
+        let finite = |x: f32| x.abs() < f32::INFINITY;
+        let (o, d) = (self.origin, self.dir);
+        let all_finite = finite(o.x) & finite(o.y) & finite(o.z);
+        let all_finite = all_finite & finite(d.x) & finite(d.y) & finite(d.z);
+        let zero_dir = (d.x == 0.0) & (d.y == 0.0) & (d.z == 0.0);
+        all_finite & !zero_dir & (self.tmin <= self.tmax)
     }
 }
 
@@ -125,5 +129,45 @@ mod tests {
         assert!(!Ray::segment(o, Vec3::ONE, 2.0, 1.0).is_valid());
         assert!(!Ray::segment(o, Vec3::ONE, f32::NAN, 1.0).is_valid());
         assert!(!Ray::segment(o, Vec3::ONE, 0.0, f32::NAN).is_valid());
+    }
+
+    #[test]
+    fn validity_matches_its_definition_on_every_special_value() {
+        // The branch-free form against the definition term by term, over every combination
+        // of special values in each field.
+        let specials = [
+            0.0,
+            -0.0,
+            1.0,
+            -2.5,
+            f32::MIN_POSITIVE,
+            f32::MAX,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        let definition = |r: &Ray| {
+            r.origin.is_finite()
+                && r.dir.is_finite()
+                && r.dir != Vec3::ZERO
+                && r.tmin <= r.tmax
+                && !r.tmax.is_nan()
+        };
+        let mut checked = 0;
+        for &a in &specials {
+            for &b in &specials {
+                for &c in &specials {
+                    let v = Vec3::new(a, b, c);
+                    for (t0, t1) in [(0.0, f32::INFINITY), (a, b), (b, a), (c, 1.0)] {
+                        for (origin, dir) in [(v, Vec3::ONE), (Vec3::ONE, v)] {
+                            let r = Ray::segment(origin, dir, t0, t1);
+                            assert_eq!(r.is_valid(), definition(&r), "{r:?}");
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert_eq!(checked, 9 * 9 * 9 * 8);
     }
 }

@@ -286,7 +286,7 @@ pub(super) fn trace_packet<B, C, L, const P: usize, const ANY: bool, Cn>(
     let (t, u, v) = (t.as_ref(), u.as_ref(), v.as_ref());
     let prim = p.prim.as_ref();
     for (i, hit) in hits.iter_mut().enumerate() {
-        *hit = if prim[i] != u32::MAX {
+        *hit = if p.has_hit(i) {
             Hit {
                 t: t[i],
                 prim: prim[i],

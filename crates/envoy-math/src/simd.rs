@@ -112,6 +112,15 @@ pub trait Float: Lane + Debug + PartialEq {
         Self::splat(v)
     }
 
+    /// [`Mask::from_bitmask`] for this type's mask, taking `self` (whose value is ignored) as
+    /// evidence that the type is usable, like [`Float::load_array_like`]: no CPU check for
+    /// native types (the packet traversal makes a mask from lane bits at every node).
+    #[inline(always)]
+    fn mask_from_bitmask_like(self, bits: u64) -> Self::Mask {
+        let _ = self;
+        Self::Mask::from_bitmask(bits)
+    }
+
     /// The first `WIDTH` bytes of `b` as lanes (`b[i] as f32`, exact), taking `self` as
     /// evidence of the ISA like [`Float::load_array_like`]; panics when `b` is shorter. One
     /// zero-extend and one convert for the native types: how quantised boxes are decoded.

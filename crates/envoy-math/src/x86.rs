@@ -281,7 +281,7 @@ impl Float for F32x4Sse {
     fn replace(self, i: usize, v: f32) -> Self {
         let mut a = self.arr();
         a[i] = v;
-        Self::from_array(a)
+        self.load_array_like(&a)
     }
     #[inline(always)]
     fn simd_lt(self, o: Self) -> M32x4Sse {
@@ -579,6 +579,11 @@ macro_rules! cmp256 {
 }
 
 impl Float for F32x8Avx {
+    #[inline(always)]
+    fn mask_from_bitmask_like(self, bits: u64) -> M32x8Avx {
+        // `self` exists, so AVX2 was checked (the type's SAFETY note).
+        M32x8Avx::from_bitmask_checked(bits)
+    }
     const WIDTH: usize = 8;
     type Mask = M32x8Avx;
     type Index = [u32; 8];
@@ -635,7 +640,7 @@ impl Float for F32x8Avx {
     fn replace(self, i: usize, v: f32) -> Self {
         let mut a = self.arr();
         a[i] = v;
-        Self::from_array(a)
+        self.load_array_like(&a)
     }
     cmp256!(simd_lt, _CMP_LT_OQ);
     cmp256!(simd_le, _CMP_LE_OQ);
@@ -688,7 +693,7 @@ impl Float for F32x8Avx {
     }
     #[inline(always)]
     fn reduce_min(self) -> f32 {
-        let x = Self::select(self.is_nan(), Self::splat(f32::INFINITY), self).0;
+        let x = Self::select(self.is_nan(), self.splat_like(f32::INFINITY), self).0;
         // SAFETY: values of this type imply its ISA (see the type's SAFETY note).
         unsafe {
             let m = _mm_min_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps::<1>(x));
@@ -699,7 +704,7 @@ impl Float for F32x8Avx {
     }
     #[inline(always)]
     fn reduce_max(self) -> f32 {
-        let x = Self::select(self.is_nan(), Self::splat(f32::NEG_INFINITY), self).0;
+        let x = Self::select(self.is_nan(), self.splat_like(f32::NEG_INFINITY), self).0;
         // SAFETY: values of this type imply its ISA (see the type's SAFETY note).
         unsafe {
             let m = _mm_max_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps::<1>(x));
@@ -743,6 +748,21 @@ impl Not for M32x8Avx {
     }
 }
 
+impl M32x8Avx {
+    /// [`Mask::from_bitmask`] once AVX2 is known to be there (checked by the caller, or
+    /// proven by an existing value of an AVX2 type).
+    #[inline(always)]
+    fn from_bitmask_checked(bits: u64) -> Self {
+        // SAFETY: only called after `require_avx2` or with a value of an AVX2 type in hand,
+        // which implies its ISA (see the type's SAFETY note).
+        unsafe {
+            let lanes = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+            let b = _mm256_and_si256(_mm256_set1_epi32(bits as u8 as i32), lanes);
+            Self(_mm256_castsi256_ps(_mm256_cmpeq_epi32(b, lanes)))
+        }
+    }
+}
+
 impl Mask for M32x8Avx {
     const WIDTH: usize = 8;
     #[inline(always)]
@@ -754,12 +774,7 @@ impl Mask for M32x8Avx {
     #[inline(always)]
     fn from_bitmask(bits: u64) -> Self {
         require_avx2();
-        // SAFETY: values of this type imply its ISA (see the type's SAFETY note).
-        unsafe {
-            let lanes = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
-            let b = _mm256_and_si256(_mm256_set1_epi32(bits as u8 as i32), lanes);
-            Self(_mm256_castsi256_ps(_mm256_cmpeq_epi32(b, lanes)))
-        }
+        Self::from_bitmask_checked(bits)
     }
     #[inline(always)]
     fn bitmask(self) -> u64 {
@@ -959,7 +974,7 @@ impl Float for F32x16Avx512 {
     fn replace(self, i: usize, v: f32) -> Self {
         let mut a = self.arr();
         a[i] = v;
-        Self::from_array(a)
+        self.load_array_like(&a)
     }
     cmp512!(simd_lt, _CMP_LT_OQ);
     cmp512!(simd_le, _CMP_LE_OQ);
@@ -1008,13 +1023,13 @@ impl Float for F32x16Avx512 {
     }
     #[inline(always)]
     fn reduce_min(self) -> f32 {
-        let x = Self::select(self.is_nan(), Self::splat(f32::INFINITY), self);
+        let x = Self::select(self.is_nan(), self.splat_like(f32::INFINITY), self);
         // SAFETY: values of this type imply its ISA (see the type's SAFETY note).
         unsafe { _mm512_reduce_min_ps(x.0) }
     }
     #[inline(always)]
     fn reduce_max(self) -> f32 {
-        let x = Self::select(self.is_nan(), Self::splat(f32::NEG_INFINITY), self);
+        let x = Self::select(self.is_nan(), self.splat_like(f32::NEG_INFINITY), self);
         // SAFETY: values of this type imply its ISA (see the type's SAFETY note).
         unsafe { _mm512_reduce_max_ps(x.0) }
     }

@@ -25,7 +25,7 @@ pub use pack::{
 pub use packet::{
     PacketHits, RayPacket, WatertightPacket, intersect_packet_box,
     intersect_packet_moller_trumbore, intersect_packet_pluecker, intersect_packet_watertight,
-    watertight_packet_hits,
+    watertight_packet_hits, watertight_packet_hits_in_pack,
 };
 pub use triangle::{TriangleHit, intersect_moller_trumbore, intersect_pluecker};
 pub use watertight::{WatertightRay, intersect_watertight};

@@ -14,7 +14,7 @@
 
 #[cfg(test)]
 use super::triangle::{intersect_moller_trumbore, intersect_pluecker};
-use super::{PreparedRay, WatertightRay};
+use super::{PreparedRay, TrianglePack, WatertightRay};
 use crate::Ray;
 use envoy_math::{Aabb, Float, Mask, Vec3, gamma};
 
@@ -271,10 +271,65 @@ pub fn watertight_packet_hits<C: Float>(
     frame: &WatertightPacket<C>,
     tri: &[Vec3; 3],
 ) -> (C::Mask, C, C, C) {
+    packet_hits(packet, frame, tri)
+}
+
+/// [`watertight_packet_hits`] against triangle `j` of `pack`, each coordinate broadcast
+/// straight from the pack's memory in the frame's axis order (gathering the corners into
+/// vectors first and then picking coordinates by the run-time permutation goes through the
+/// stack).
+#[inline(always)]
+pub fn watertight_packet_hits_in_pack<C: Float, const N: usize>(
+    packet: &RayPacket<C>,
+    frame: &WatertightPacket<C>,
+    pack: &TrianglePack<N>,
+    j: usize,
+) -> (C::Mask, C, C, C) {
+    packet_hits(packet, frame, &(pack, j))
+}
+
+/// Where the packet kernel reads a triangle's corners from.
+trait Corners {
+    /// Coordinate `axis` of corner `k`.
+    fn coord(&self, k: usize, axis: usize) -> f32;
+    /// All three corners (for the kernel's rare scalar path).
+    fn corners(&self) -> [Vec3; 3];
+}
+
+impl Corners for [Vec3; 3] {
+    #[inline(always)]
+    fn coord(&self, k: usize, axis: usize) -> f32 {
+        self[k].to_array()[axis]
+    }
+    #[inline(always)]
+    fn corners(&self) -> [Vec3; 3] {
+        *self
+    }
+}
+
+impl<const N: usize> Corners for (&TrianglePack<N>, usize) {
+    #[inline(always)]
+    fn coord(&self, k: usize, axis: usize) -> f32 {
+        let (pack, j) = *self;
+        [&pack.v0, &pack.v1, &pack.v2][k][axis][j]
+    }
+    #[inline(always)]
+    fn corners(&self) -> [Vec3; 3] {
+        self.0.triangle(self.1)
+    }
+}
+
+/// The body of [`watertight_packet_hits`] for any corner source.
+#[inline(always)]
+fn packet_hits<C: Float, T: Corners>(
+    packet: &RayPacket<C>,
+    frame: &WatertightPacket<C>,
+    tri: &T,
+) -> (C::Mask, C, C, C) {
     let s = frame.shear;
-    let (ax, ay, az) = sheared_packet(frame, tri[0]);
-    let (bx, by, bz) = sheared_packet(frame, tri[1]);
-    let (cx, cy, cz) = sheared_packet(frame, tri[2]);
+    let (ax, ay, az) = sheared_packet(frame, tri, 0);
+    let (bx, by, bz) = sheared_packet(frame, tri, 1);
+    let (cx, cy, cz) = sheared_packet(frame, tri, 2);
     let u = cx * by - cy * bx;
     let v = ax * cy - ay * cx;
     let w = bx * ay - by * ax;
@@ -315,7 +370,7 @@ pub fn watertight_packet_hits<C: Float>(
                 packet.tmin.extract(i),
                 packet.tmax.extract(i),
             );
-            if let Some(h) = scalar_watertight(&ray, tri) {
+            if let Some(h) = scalar_watertight(&ray, &tri.corners()) {
                 bits |= 1 << i;
                 t = t.replace(i, h.t);
                 hu = hu.replace(i, h.u);
@@ -331,12 +386,15 @@ pub fn watertight_packet_hits<C: Float>(
 /// Plain functions, not closures, here and below: a closure LLVM declines to inline loses the
 /// caller's target features.
 #[inline(always)]
-fn sheared_packet<C: Float>(frame: &WatertightPacket<C>, p: Vec3) -> (C, C, C) {
+fn sheared_packet<C: Float, T: Corners>(
+    frame: &WatertightPacket<C>,
+    tri: &T,
+    k: usize,
+) -> (C, C, C) {
     let (s, o, [kx, ky, kz]) = (frame.shear, frame.origin_perm, frame.perm);
-    let p = p.to_array();
-    let az = s.x.splat_like(p[kz]) - o.z;
-    let ax = s.x.splat_like(p[kx]) - o.x;
-    let ay = s.x.splat_like(p[ky]) - o.y;
+    let az = s.x.splat_like(tri.coord(k, kz)) - o.z;
+    let ax = s.x.splat_like(tri.coord(k, kx)) - o.x;
+    let ay = s.x.splat_like(tri.coord(k, ky)) - o.y;
     (ax - s.x * az, ay - s.y * az, az)
 }
 
@@ -587,7 +645,35 @@ mod tests {
                 packet.active = C::Mask::from_bitmask(lanes);
                 let frame = WatertightPacket::<C>::new(chunk, lanes).expect("one permutation");
                 let mut hits = PacketHits::<C>::default();
+                // The same triangles in packs of four, for the kernel that reads packs.
+                let ids: Vec<u32> = (0..tris.len() as u32).collect();
+                let packs: Vec<TrianglePack<4>> = tris
+                    .chunks(4)
+                    .zip(ids.chunks(4))
+                    .map(|(t, i)| TrianglePack::new(t, i))
+                    .collect();
                 for (k, tri) in tris.iter().enumerate() {
+                    let direct = watertight_packet_hits(&packet, &frame, tri);
+                    let in_pack =
+                        watertight_packet_hits_in_pack(&packet, &frame, &packs[k / 4], k % 4);
+                    assert_eq!(direct.0.bitmask(), in_pack.0.bitmask(), "triangle {k}");
+                    let bits = |(_, t, u, v): (C::Mask, C, C, C)| {
+                        [t, u, v].map(|x| {
+                            x.to_array()
+                                .as_ref()
+                                .iter()
+                                .map(|f| f.to_bits())
+                                .collect::<Vec<_>>()
+                        })
+                    };
+                    let hit = direct.0.bitmask();
+                    for (a, b) in bits(direct).iter().zip(&bits(in_pack)) {
+                        for i in 0..C::WIDTH {
+                            if hit >> i & 1 == 1 {
+                                assert_eq!(a[i], b[i], "triangle {k}, lane {i}");
+                            }
+                        }
+                    }
                     intersect_packet_watertight(&mut packet, &mut hits, &frame, tri, k as u32);
                 }
                 let (tmax, u, v) = (packet.tmax.to_array(), hits.u.to_array(), hits.v.to_array());

@@ -30,7 +30,7 @@ use super::wide::{PackQuery, WideTriangles};
 use crate::bvh::{ChildRef, WideNode};
 use crate::intersect::{
     PackHit, PackRay, PreparedRay, RayPacket, TrianglePack, WatertightPacket,
-    watertight_packet_hits,
+    watertight_packet_hits_in_pack,
 };
 use crate::traverse::{Counters, LeafQuery, WideTraversal, new_stack};
 use crate::{Hit, Ray};
@@ -147,13 +147,13 @@ where
         counters: &mut Cn,
     ) -> u64 {
         let mut packet = self.packet;
-        packet.active = C::Mask::from_bitmask(lanes);
+        packet.active = packet.tmin.mask_from_bitmask_like(lanes);
         let mut hit_lanes = 0;
         for k in first..first + count {
             let pack = &self.packs[k as usize];
             for j in 0..pack.len() {
                 counters.primitives_tested(lanes.count_ones());
-                let (ok, t, u, v) = watertight_packet_hits(&packet, frame, &pack.triangle(j));
+                let (ok, t, u, v) = watertight_packet_hits_in_pack(&packet, frame, pack, j);
                 let mut bits = ok.bitmask();
                 if bits == 0 {
                     continue;
@@ -171,7 +171,7 @@ where
                         }
                     }
                 }
-                let ok = C::Mask::from_bitmask(bits);
+                let ok = t.mask_from_bitmask_like(bits);
                 packet.tmax = C::select(ok, t, packet.tmax);
                 self.u = C::select(ok, u, self.u);
                 self.v = C::select(ok, v, self.v);
@@ -185,7 +185,7 @@ where
                 hit_lanes |= bits;
                 if ANY {
                     // Lanes with a hit are done.
-                    packet.active = C::Mask::from_bitmask(lanes & !hit_lanes);
+                    packet.active = t.mask_from_bitmask_like(lanes & !hit_lanes);
                     if packet.active.none() {
                         self.packet.tmax = packet.tmax;
                         return hit_lanes;
@@ -348,7 +348,7 @@ fn transpose<C: Float>(proof: C, rays: &[Ray]) -> RayPacket<C> {
         inv_dir: Vec3::new(one / dir.x, one / dir.y, one / dir.z),
         tmin: proof.load_array_like(&cols[6]),
         tmax: proof.load_array_like(&cols[7]),
-        active: C::Mask::from_bitmask(0),
+        active: proof.mask_from_bitmask_like(0),
     }
 }
 
@@ -372,6 +372,37 @@ const fn max_single_leaf_lanes(k: usize) -> usize {
 #[inline(always)]
 fn slab<C: Float>(plane: f32, o: C, id: C) -> C {
     (o.splat_like(plane) - o) * id
+}
+
+/// The slab test of every lane (origins `o`, scaled reciprocals `id_near` / `id_far`, all in
+/// the octant whose entry sides are `ns`, range `tmin..tmax`) against child `s` of `node`:
+/// the lanes whose ray enters the box, and each lane's entry distance.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn lanes_entering<C: Float>(
+    node: &WideNode<8>,
+    s: usize,
+    ns: [usize; 3],
+    o: &[C; 3],
+    id_near: &[C; 3],
+    id_far: &[C; 3],
+    tmin: C,
+    tmax: C,
+) -> (C::Mask, C) {
+    let b = &node.bounds;
+    let neg_inf = tmin.splat_like(f32::NEG_INFINITY);
+    let pos_inf = tmin.splat_like(f32::INFINITY);
+    let near = slab(b[ns[0]][0][s], o[0], id_near[0]).fast_max(
+        slab(b[ns[1]][1][s], o[1], id_near[1])
+            .fast_max(slab(b[ns[2]][2][s], o[2], id_near[2]).fast_max(neg_inf)),
+    );
+    let far = slab(b[1 - ns[0]][0][s], o[0], id_far[0]).fast_min(
+        slab(b[1 - ns[1]][1][s], o[1], id_far[1])
+            .fast_min(slab(b[1 - ns[2]][2][s], o[2], id_far[2]).fast_min(pos_inf)),
+    );
+    let near = near.fast_max(tmin);
+    let far = far.fast_min(tmax);
+    (near.simd_le(far), near)
 }
 
 /// Walks the tree with the lanes `lanes` of `p`, all in direction octant `octant`.
@@ -412,9 +443,17 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
         md += p.rays[i].dir;
     }
     let md = md.to_array();
-    let neg_inf = proof.splat_like(f32::NEG_INFINITY);
     let pos_inf = proof.splat_like(f32::INFINITY);
     let bproof = B::splat(0.0);
+    let frustum = Frustum::new(
+        bproof,
+        group,
+        &o,
+        &inv,
+        (1.0 - SLACK, 1.0 + SLACK),
+        proof,
+        ns,
+    );
     let mut single_stack = new_stack();
     let mut refs: [MaybeUninit<ChildRef>; STACK_SIZE] =
         [const { MaybeUninit::uninit() }; STACK_SIZE];
@@ -481,28 +520,28 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
         } else {
             let node = &nodes[cur.index()];
             let b = &node.bounds;
-            let active = C::Mask::from_bitmask(cur_lanes);
+            let active = proof.mask_from_bitmask_like(cur_lanes);
             let tmin = p.packet.tmin;
             let tmax = p.packet.tmax;
             // Children hit by some lane: reference, per-lane entry distances, order key.
             let mut found: [(ChildRef, f32); 8] = [(ChildRef::EMPTY, 0.0); 8];
             let mut found_d: [MaybeUninit<C>; 8] = [const { MaybeUninit::uninit() }; 8];
             let mut n = 0;
-            for (s, &c) in node.children.iter().enumerate() {
+            // Only the children that some lane of the group may hit, by one test of all
+            // eight boxes against the group's frustum; each of those against every lane.
+            let mut candidates = match &frustum {
+                Some(f) => f.candidates(node, ns, tmax, active),
+                None => u64::MAX,
+            } & 0xff;
+            while candidates != 0 {
+                let s = candidates.trailing_zeros() as usize;
+                candidates &= candidates - 1;
+                let c = node.children[s];
                 if c == ChildRef::EMPTY {
                     continue;
                 }
-                let near = slab(b[ns[0]][0][s], o[0], id_near[0]).fast_max(
-                    slab(b[ns[1]][1][s], o[1], id_near[1])
-                        .fast_max(slab(b[ns[2]][2][s], o[2], id_near[2]).fast_max(neg_inf)),
-                );
-                let far = slab(b[1 - ns[0]][0][s], o[0], id_far[0]).fast_min(
-                    slab(b[1 - ns[1]][1][s], o[1], id_far[1])
-                        .fast_min(slab(b[1 - ns[2]][2][s], o[2], id_far[2]).fast_min(pos_inf)),
-                );
-                let near = near.fast_max(tmin);
-                let far = far.fast_min(tmax);
-                let hit = active & near.simd_le(far);
+                let (hit, near) = lanes_entering(node, s, ns, &o, &id_near, &id_far, tmin, tmax);
+                let hit = active & hit;
                 if hit.none() {
                     continue;
                 }
@@ -532,7 +571,7 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
                 // SAFETY: entries `0..n` of `found_d` were written above.
                 let d = unsafe { found_d[n - 1].assume_init() };
                 cur = found[n - 1].0;
-                cur_lanes = (d.simd_le(p.packet.tmax) & C::Mask::from_bitmask(lanes)).bitmask();
+                cur_lanes = (d.simd_le(p.packet.tmax) & d.mask_from_bitmask_like(lanes)).bitmask();
                 if cur_lanes != 0 {
                     continue;
                 }
@@ -544,7 +583,7 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
             sp -= 1;
             // SAFETY: entries below the old `sp` were written when pushed.
             let (r, d) = unsafe { (refs[sp].assume_init(), dists[sp].assume_init()) };
-            let m = (d.simd_le(p.packet.tmax) & C::Mask::from_bitmask(lanes)).bitmask();
+            let m = (d.simd_le(p.packet.tmax) & d.mask_from_bitmask_like(lanes)).bitmask();
             if m != 0 {
                 next = Some((r, m));
                 break;
@@ -557,6 +596,111 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
             }
             None => return,
         }
+    }
+}
+
+/// A conservative bound of what the slab test computes for any lane of a group, over all
+/// eight children of a node in one SIMD pass: a child that no lane can hit is culled at the
+/// price of one single-ray box test instead of one packet box test per child (interval
+/// arithmetic over the packet's rays, as in Wald, Boulos & Shirley, "Ray Tracing Deformable
+/// Scenes Using Dynamic Bounding Volume Hierarchies", ACM TOG 2007).
+///
+/// Per axis the group's origins lie in `[o_lo, o_hi]` and its scaled reciprocals in
+/// `[d_lo, d_hi]`, all of one sign (the group is one octant) and finite (groups with a zero
+/// direction component get no frustum). A lane's distance to a plane `P` is
+/// `fl(fl(P − o)·d)`; rounding is monotone, so evaluating the same expression at the ends of
+/// the intervals bounds it exactly, without slack: the least entry distance is at the origin
+/// end farthest along the direction (`o_hi` for a positive direction), at either end of `d`;
+/// the greatest exit distance at the other origin end. A child whose greatest entry bound
+/// exceeds its least exit bound is missed by every lane. No NaN arises for a real child (its
+/// planes and `o` are finite, `d` is finite and non-zero); an empty slot's infinite planes
+/// give a NaN or a miss, and are culled either way.
+struct Frustum<B> {
+    /// Per axis: the origin bound entry distances are measured from.
+    o_near: [B; 3],
+    /// Per axis: the origin bound exit distances are measured from.
+    o_far: [B; 3],
+    /// Per axis: both ends of the entry reciprocals.
+    id_near: [[B; 2]; 3],
+    /// Per axis: both ends of the exit reciprocals.
+    id_far: [[B; 2]; 3],
+    /// The least `tmin` of the group.
+    tmin: B,
+}
+
+impl<B: Float<Array = [f32; 8]>> Frustum<B> {
+    /// The frustum of the lanes `group` (each with `tmin ≥ 0`, all in the octant whose entry
+    /// sides are `ns`), from the packet's origins `o` and reciprocals `inv`, scaled by `down`
+    /// for entry and `up` for exit distances as the walk scales them; `None` when some lane's
+    /// scaled reciprocal is infinite.
+    #[inline(always)]
+    fn new<C: Float>(
+        proof: B,
+        group: u64,
+        o: &[C; 3],
+        inv: &[C; 3],
+        (down, up): (f32, f32),
+        tmin: C,
+        ns: [usize; 3],
+    ) -> Option<Self> {
+        let m = tmin.mask_from_bitmask_like(group);
+        let (inf, neg_inf) = (
+            tmin.splat_like(f32::INFINITY),
+            tmin.splat_like(f32::NEG_INFINITY),
+        );
+        let lo = |x: C| C::select(m, x, inf).reduce_min();
+        let hi = |x: C| C::select(m, x, neg_inf).reduce_max();
+        let mut f = Self {
+            o_near: [proof; 3],
+            o_far: [proof; 3],
+            id_near: [[proof; 2]; 3],
+            id_far: [[proof; 2]; 3],
+            tmin: proof.splat_like(lo(tmin)),
+        };
+        for a in 0..3 {
+            let (o_lo, o_hi) = (proof.splat_like(lo(o[a])), proof.splat_like(hi(o[a])));
+            // Side 0 (the min planes) is entered by rays of positive direction.
+            (f.o_near[a], f.o_far[a]) = if ns[a] == 0 {
+                (o_hi, o_lo)
+            } else {
+                (o_lo, o_hi)
+            };
+            // Scaling by a positive constant is monotone, so the scaled ends are the ends of
+            // the lanes' scaled values; and when both ends are finite, so is every lane.
+            let (i_lo, i_hi) = (lo(inv[a]), hi(inv[a]));
+            let (f_lo, f_hi) = (i_lo * up, i_hi * up);
+            if !(f_lo.is_finite() && f_hi.is_finite()) {
+                return None;
+            }
+            f.id_near[a] = [proof.splat_like(i_lo * down), proof.splat_like(i_hi * down)];
+            f.id_far[a] = [proof.splat_like(f_lo), proof.splat_like(f_hi)];
+        }
+        Some(f)
+    }
+
+    /// The slots of `node` that some lane of `active` (with far ends `tmax`) may hit, as bits.
+    #[inline(always)]
+    fn candidates<C: Float>(
+        &self,
+        node: &WideNode<8>,
+        ns: [usize; 3],
+        tmax: C,
+        active: C::Mask,
+    ) -> u64 {
+        let b = &node.bounds;
+        let proof = self.tmin;
+        let far_end = C::select(active, tmax, tmax.splat_like(f32::NEG_INFINITY)).reduce_max();
+        let mut near = self.tmin;
+        let mut far = proof.splat_like(far_end);
+        for a in 0..3 {
+            let x = proof.load_array_like(&b[ns[a]][a]) - self.o_near[a];
+            let [d0, d1] = self.id_near[a];
+            near = near.fast_max((x * d0).fast_min(x * d1));
+            let y = proof.load_array_like(&b[1 - ns[a]][a]) - self.o_far[a];
+            let [d0, d1] = self.id_far[a];
+            far = far.fast_min((y * d0).fast_max(y * d1));
+        }
+        near.simd_le(far).bitmask()
     }
 }
 
@@ -658,5 +802,179 @@ impl WideTriangles<8, 4> {
         let _ = isa;
         use envoy_math::{F32x4, F32x8};
         packets_chunk::<F32x8, F32x8, F32x4, ANY, Cn>(nodes, packs, rays, hits, counters)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Frustum, SLACK, lanes_entering};
+    use crate::bvh::{ChildRef, WideNode};
+    use crate::rays::Pcg32;
+    use envoy_math::{F32x8, Float, Mask};
+
+    /// Eight lanes of an octant group as the walk holds them: origins, reciprocals scaled by
+    /// the slack, `tmin`, `tmax`.
+    struct Lanes {
+        o: [[f32; 8]; 3],
+        inv: [[f32; 8]; 3],
+        tmin: [f32; 8],
+        tmax: [f32; 8],
+    }
+
+    /// A random number in `[lo, hi)`.
+    fn uniform(rng: &mut Pcg32, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * rng.next_f32()
+    }
+
+    /// Random lanes in `octant`: a common direction with a per-lane spread, origins spread
+    /// around a point (sometimes all equal, sometimes on one of `planes`), direction
+    /// components from tiny to huge.
+    /// With a `target`, the common direction points from the origins' centre at it (the
+    /// octant is then the one of that direction); the octant is returned.
+    fn lanes(
+        rng: &mut Pcg32,
+        octant: usize,
+        planes: &[f32],
+        target: Option<[f32; 3]>,
+    ) -> (Lanes, usize) {
+        let mut base = [0, 1, 2].map(|_| uniform(rng, 0.01, 1.0));
+        let spread = [0.0, 1e-3, 0.1, 1.0][rng.next_u32() as usize % 4];
+        let scale = [1.0, 1e-20, 1e20, 1e-38][rng.next_u32() as usize % 4];
+        let centre = [0, 1, 2].map(|_| uniform(rng, -3.0, 3.0));
+        let mut octant = octant;
+        if let Some(t) = target {
+            octant = 0;
+            for a in 0..3 {
+                let d = t[a] - centre[a];
+                base[a] = d.abs();
+                octant |= usize::from(d < 0.0) << a;
+            }
+        }
+        let o_spread = [0.0, 1e-4, 0.5, 4.0][rng.next_u32() as usize % 4];
+        let mut l = Lanes {
+            o: [[0.0; 8]; 3],
+            inv: [[0.0; 8]; 3],
+            tmin: [0.0; 8],
+            tmax: [f32::INFINITY; 8],
+        };
+        for i in 0..8 {
+            for a in 0..3 {
+                let sign = if octant >> a & 1 == 1 { -1.0 } else { 1.0 };
+                // A component that may be tiny but never zero (zero gives no frustum).
+                let d = (base[a] + spread * rng.next_f32()).max(1e-6) * scale * sign;
+                let d = if rng.next_u32().is_multiple_of(16) {
+                    sign * 1e-30
+                } else {
+                    d
+                };
+                l.inv[a][i] = 1.0 / d;
+                l.o[a][i] = if rng.next_u32().is_multiple_of(8) {
+                    planes[rng.next_u32() as usize % planes.len()]
+                } else {
+                    centre[a] + o_spread * (rng.next_f32() - 0.5)
+                };
+            }
+            if rng.next_u32().is_multiple_of(4) {
+                l.tmin[i] = uniform(rng, 0.0, 2.0);
+            }
+            if rng.next_u32().is_multiple_of(3) {
+                l.tmax[i] = l.tmin[i] + uniform(rng, 0.0, 5.0);
+            }
+        }
+        (l, octant)
+    }
+
+    /// A node with up to eight random boxes (some flat, some slots empty).
+    fn node(rng: &mut Pcg32) -> WideNode<8> {
+        let mut n = WideNode::<8>::EMPTY;
+        for s in 0..8 {
+            if rng.next_u32().is_multiple_of(10) {
+                continue;
+            }
+            for a in 0..3 {
+                let lo = uniform(rng, -4.0, 4.0);
+                let e = if rng.next_u32().is_multiple_of(6) {
+                    0.0
+                } else {
+                    uniform(rng, 0.0, 3.0)
+                };
+                n.bounds[0][a][s] = lo;
+                n.bounds[1][a][s] = lo + e;
+            }
+            n.children[s] = ChildRef::node(1);
+        }
+        n
+    }
+
+    /// The frustum never culls a child that some active lane of the group enters by the
+    /// walk's own per-lane test, whatever the spread of the lanes; and it does cull.
+    fn frustum_is_conservative<C: Float<Array = [f32; 8]>, B: Float<Array = [f32; 8]>>() {
+        let (proof, bproof) = (C::splat(0.0), B::splat(0.0));
+        let mut rng = Pcg32::new(29);
+        let (mut culled, mut entered, mut no_frustum) = (0u32, 0u32, 0u32);
+        for case in 0..20_000 {
+            let node = node(&mut rng);
+            let planes: Vec<f32> = node.bounds.iter().flatten().flatten().copied().collect();
+            let planes: Vec<f32> = planes.into_iter().filter(|p| p.is_finite()).collect();
+            let planes = if planes.is_empty() { vec![0.0] } else { planes };
+            // Half the groups aim at a child's centre, so that many boxes are entered.
+            let s = rng.next_u32() as usize % 8;
+            let target = (case % 2 == 0 && node.children[s] != ChildRef::EMPTY)
+                .then(|| [0, 1, 2].map(|a| 0.5 * (node.bounds[0][a][s] + node.bounds[1][a][s])));
+            let (l, octant) = lanes(&mut rng, case % 8, &planes, target);
+            let group = (rng.next_u32() as u64 & 0xff) | 1 << (case % 8);
+            let active = group & (rng.next_u32() as u64 | 1 << group.trailing_zeros());
+            let ns = [octant & 1, octant >> 1 & 1, octant >> 2 & 1];
+            let v = |a: &[f32; 8]| proof.load_array_like(a);
+            let o = [v(&l.o[0]), v(&l.o[1]), v(&l.o[2])];
+            let inv = [v(&l.inv[0]), v(&l.inv[1]), v(&l.inv[2])];
+            let (down, up) = (proof.splat_like(1.0 - SLACK), proof.splat_like(1.0 + SLACK));
+            let id_near = [inv[0] * down, inv[1] * down, inv[2] * down];
+            let id_far = [inv[0] * up, inv[1] * up, inv[2] * up];
+            let (tmin, tmax) = (v(&l.tmin), v(&l.tmax));
+            let scale = (1.0 - SLACK, 1.0 + SLACK);
+            let Some(f) = Frustum::new(bproof, group, &o, &inv, scale, tmin, ns) else {
+                no_frustum += 1;
+                continue;
+            };
+            let candidates = f.candidates(&node, ns, tmax, proof.mask_from_bitmask_like(active));
+            for s in 0..8 {
+                if node.children[s] == ChildRef::EMPTY {
+                    continue;
+                }
+                let (hit, _) = lanes_entering(&node, s, ns, &o, &id_near, &id_far, tmin, tmax);
+                let hit = hit.bitmask() & active;
+                if hit != 0 {
+                    entered += 1;
+                    assert!(
+                        candidates >> s & 1 == 1,
+                        "case {case}: child {s} entered by lanes {hit:#x} but culled"
+                    );
+                } else if candidates >> s & 1 == 0 {
+                    culled += 1;
+                }
+            }
+        }
+        assert!(
+            entered > 5_000 && culled > 10_000,
+            "{entered} entered, {culled} culled"
+        );
+        assert!(
+            no_frustum > 0 && no_frustum < 2_000,
+            "{no_frustum} without a frustum"
+        );
+    }
+
+    #[test]
+    fn frustum_never_culls_a_child_some_lane_enters() {
+        frustum_is_conservative::<F32x8, F32x8>();
+        #[cfg(all(
+            any(target_arch = "x86", target_arch = "x86_64"),
+            target_feature = "sse2"
+        ))]
+        if envoy_math::x86::has_avx2() {
+            use envoy_math::x86::F32x8Avx;
+            frustum_is_conservative::<F32x8Avx, F32x8Avx>();
+        }
     }
 }

@@ -1172,6 +1172,7 @@ mod tests {
         assert_eq!(pm.all(), nm.all());
         let k = pm.bitmask();
         assert_eq!(N::Mask::from_bitmask(k).bitmask(), k);
+        assert_eq!(na.mask_from_bitmask_like(k).bitmask(), k);
         assert_eq!(
             bits(P::select(pm, pa, pb).to_array().as_ref()),
             bits(N::select(nm, na, nb).to_array().as_ref())

@@ -20,7 +20,7 @@ pub use layout::{Layout, UnknownLayout};
 pub use node::Bvh2Node;
 pub(crate) use stats::node_cost;
 pub use stats::{BvhStats, SahCost};
-pub use wide::{ChildRef, WideBvh, WideBvhStats, WideNode, WideNodeRead};
+pub use wide::{ChildRef, PlaneRow, WideBvh, WideBvhStats, WideNode, WideNodeRead};
 pub use wide_quantized::{QuantizedNode, quantize, validate_quantized};
 
 use envoy_math::Aabb;

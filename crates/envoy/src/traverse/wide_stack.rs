@@ -21,7 +21,7 @@
 use super::{Counters, LeafQuery};
 use crate::Ray;
 use crate::build::MAX_TREE_DEPTH;
-use crate::bvh::{ChildRef, WideNodeRead};
+use crate::bvh::{ChildRef, PlaneRow, WideNodeRead};
 use envoy_math::{Float, Mask, gamma, prefetch};
 use std::mem::MaybeUninit;
 
@@ -62,8 +62,10 @@ pub(crate) struct WideTraversal<B> {
     /// True for rays with `tmin < 0`: their distances are widened
     /// after the fact, by magnitude.
     widen_after: bool,
-    /// Per axis: the bounds side (0 = min row, 1 = max row) the ray enters by.
-    near_side: [usize; 3],
+    /// Per axis: the row of planes the ray enters by (the min corners for a positive
+    /// direction), and the one it leaves by.
+    near: [PlaneRow; 3],
+    far: [PlaneRow; 3],
     tmin: B,
     /// What the next step visits.
     cur: ChildRef,
@@ -81,7 +83,8 @@ impl<B: Float> WideTraversal<B> {
             id_near: [proof; 3],
             id_far: [proof; 3],
             widen_after: false,
-            near_side: [0; 3],
+            near: [0, 1, 2].map(|a| PlaneRow::new(0, a)),
+            far: [0, 1, 2].map(|a| PlaneRow::new(1, a)),
             tmin: proof,
             cur: ChildRef::node(0),
             sp: 0,
@@ -113,7 +116,9 @@ impl<B: Float> WideTraversal<B> {
             self.o[a] = proof.splat_like(org[a]);
             self.id_near[a] = proof.splat_like(inv[a] * down);
             self.id_far[a] = proof.splat_like(inv[a] * up);
-            self.near_side[a] = inv[a].is_sign_negative() as usize;
+            let side = inv[a].is_sign_negative() as usize;
+            self.near[a] = PlaneRow::new(side, a);
+            self.far[a] = PlaneRow::new(1 - side, a);
         }
         self.tmin = proof.splat_like(ray.tmin);
         self.cur = ChildRef::node(0);
@@ -158,19 +163,19 @@ impl<B: Float> WideTraversal<B> {
         }
         let node = &nodes[self.cur.index()];
         let proof = self.tmin;
-        let (o, ns) = (&self.o, &self.near_side);
+        let (o, nr, fr) = (&self.o, &self.near, &self.far);
         // `slab` is a plain function, not a closure: a closure that LLVM declines to inline
         // loses the caller's target features, and every lane operation in it becomes a call
         // (the 1M-triangle sphere's bvh8q primary rays ran 5× slower that way).
         let (idn, idf) = (&self.id_near, &self.id_far);
-        let near = slab(node, proof, o, idn, ns[0], 0).fast_max(
-            slab(node, proof, o, idn, ns[1], 1).fast_max(
-                slab(node, proof, o, idn, ns[2], 2).fast_max(proof.splat_like(f32::NEG_INFINITY)),
+        let near = slab(node, proof, o, idn, nr[0], 0).fast_max(
+            slab(node, proof, o, idn, nr[1], 1).fast_max(
+                slab(node, proof, o, idn, nr[2], 2).fast_max(proof.splat_like(f32::NEG_INFINITY)),
             ),
         );
-        let far = slab(node, proof, o, idf, 1 - ns[0], 0).fast_min(
-            slab(node, proof, o, idf, 1 - ns[1], 1).fast_min(
-                slab(node, proof, o, idf, 1 - ns[2], 2).fast_min(proof.splat_like(f32::INFINITY)),
+        let far = slab(node, proof, o, idf, fr[0], 0).fast_min(
+            slab(node, proof, o, idf, fr[1], 1).fast_min(
+                slab(node, proof, o, idf, fr[2], 2).fast_min(proof.splat_like(f32::INFINITY)),
             ),
         );
         let (near, far) = if self.widen_after {
@@ -279,17 +284,18 @@ impl<B: Float> WideTraversal<B> {
 }
 
 /// The distances along the ray (origin `o`, scaled reciprocal direction `id`) to the `W`
-/// children's planes of `side` on axis `a`.
+/// children's planes of `row`, which lies on axis `a`.
 #[inline(always)]
 fn slab<B: Float<Array = [f32; W]>, const W: usize, N: WideNodeRead<W>>(
     node: &N,
     proof: B,
     o: &[B; 3],
     id: &[B; 3],
-    side: usize,
+    row: PlaneRow,
     a: usize,
 ) -> B {
-    (node.plane(proof, side, a) - o[a]) * id[a]
+    debug_assert_eq!(row.axis(), a);
+    (node.plane_row(proof, row) - o[a]) * id[a]
 }
 
 /// Walks the wide tree `nodes` with `ray`, calling `query.leaf(first_pack, pack_count)` for each

@@ -405,6 +405,18 @@ fn lanes_entering<C: Float>(
     (near.simd_le(far), near)
 }
 
+/// Starts loading what `c` refers to: a node, or a leaf's first pack.
+#[inline(always)]
+fn prefetch_child<const P: usize>(nodes: &[WideNode<8>], packs: &[TrianglePack<P>], c: ChildRef) {
+    if c.is_leaf() {
+        if let Some(pack) = packs.get(c.packs().0) {
+            envoy_math::prefetch(pack);
+        }
+    } else if let Some(node) = nodes.get(c.index()) {
+        envoy_math::prefetch(node);
+    }
+}
+
 /// Walks the tree with the lanes `lanes` of `p`, all in direction octant `octant`.
 #[inline(always)]
 fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
@@ -547,6 +559,12 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
                 }
                 let key = b[ns[0]][0][s] * md[0] + b[ns[1]][1][s] * md[1] + b[ns[2]][2][s] * md[2];
                 found[n] = (c, key);
+                // Its memory starts loading now, while the other children are tested and
+                // nearer subtrees walked: the loads of leaf packs not yet in cache were a
+                // fifth of the packet walk's time (perf, 1M sphere, primary rays), and this
+                // took 66–69 → 61–63 ns per ray in the host's fast state (alternating runs;
+                // prefetching every pack of a leaf instead of the first: no difference).
+                prefetch_child(nodes, p.packs, c);
                 found_d[n] = MaybeUninit::new(C::select(hit, near, pos_inf));
                 n += 1;
             }

@@ -446,15 +446,14 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
     // Written out: `array::map` is not always inlined (see the single-ray walk).
     let id_near = [inv[0] * down, inv[1] * down, inv[2] * down];
     let id_far = [inv[0] * up, inv[1] * up, inv[2] * up];
-    // The majority direction, for the order children are visited in.
-    let mut md = Vec3::ZERO;
-    let mut l = lanes;
-    while l != 0 {
-        let i = l.trailing_zeros() as usize;
-        l &= l - 1;
-        md += p.rays[i].dir;
-    }
-    let md = md.to_array();
+    // The packet's direction, for the order children are visited in: the sum of its first and
+    // last lanes' directions (the group is one octant, so this points between all of them).
+    // Only the order depends on it, never a result.
+    let (first, last) = (
+        lanes.trailing_zeros() as usize,
+        63 - lanes.leading_zeros() as usize,
+    );
+    let md = (p.rays[first].dir + p.rays[last].dir).to_array();
     let pos_inf = proof.splat_like(f32::INFINITY);
     let bproof = B::splat(0.0);
     let frustum = Frustum::new(

@@ -214,6 +214,52 @@ impl<C: Float> WatertightPacket<C> {
         Self::from_prepared(&prepared[..rays.len()], lanes)
     }
 
+    /// [`WatertightPacket::new`] for the lanes `lanes` of `packet` (valid rays), computed
+    /// over all lanes at once: the axis permutation from per-lane comparisons (the rule of
+    /// [`WatertightRay::new`]), the shears by three vector divisions, which round as the
+    /// scalar ones do. Preparing each lane on its own (three scalar divisions each) was about
+    /// a tenth of a packet walk of sponza's camera rays (perf). Other lanes hold zeros.
+    #[inline(always)]
+    pub fn from_packet(packet: &RayPacket<C>, lanes: u64) -> Option<Self> {
+        let d = packet.dir;
+        let (ax, ay, az) = (d.x.abs(), d.y.abs(), d.z.abs());
+        let x_main = (ax.simd_ge(ay) & ax.simd_ge(az)).bitmask() & lanes;
+        let y_main = ay.simd_ge(az).bitmask() & lanes & !x_main;
+        let z_main = lanes & !x_main & !y_main;
+        let kz = if x_main == lanes {
+            0
+        } else if y_main == lanes {
+            1
+        } else if z_main == lanes {
+            2
+        } else {
+            return None;
+        };
+        let dirs = [d.x, d.y, d.z];
+        let zero = d.x.splat_like(0.0);
+        let backwards = dirs[kz].simd_lt(zero).bitmask() & lanes;
+        let (mut kx, mut ky) = ((kz + 1) % 3, (kz + 2) % 3);
+        // Keep the winding of the permuted frame when the main axis points backwards.
+        if backwards == lanes {
+            std::mem::swap(&mut kx, &mut ky);
+        } else if backwards != 0 {
+            return None;
+        }
+        let m = zero.mask_from_bitmask_like(lanes);
+        let o = [packet.origin.x, packet.origin.y, packet.origin.z];
+        let keep = |x: C| C::select(m, x, zero);
+        let one = zero.splat_like(1.0);
+        Some(Self {
+            perm: [kx, ky, kz],
+            origin_perm: Vec3::new(keep(o[kx]), keep(o[ky]), keep(o[kz])),
+            shear: Vec3::new(
+                keep(dirs[kx] / dirs[kz]),
+                keep(dirs[ky] / dirs[kz]),
+                keep(one / dirs[kz]),
+            ),
+        })
+    }
+
     /// [`WatertightPacket::new`] from rays already prepared for the pack kernel: lane `i` is
     /// `prepared[i]` for each bit `i` of `lanes` (lanes without a prepared ray are skipped).
     /// Inlined, so that it runs in the caller's SIMD instruction set (out of line it lost the
@@ -644,6 +690,31 @@ mod tests {
                 let mut packet = RayPacket::<C>::new(chunk);
                 packet.active = C::Mask::from_bitmask(lanes);
                 let frame = WatertightPacket::<C>::new(chunk, lanes).expect("one permutation");
+                // The frame made over the packet's lanes at once is the same, bit for bit; and
+                // lanes of two permutations give none either way.
+                let simd = WatertightPacket::<C>::from_packet(&packet, lanes).expect("one perm");
+                let bits = |v: Vec3<C>| {
+                    [v.x, v.y, v.z].map(|c| {
+                        c.to_array()
+                            .as_ref()
+                            .iter()
+                            .map(|f| f.to_bits())
+                            .collect::<Vec<_>>()
+                    })
+                };
+                assert_eq!(simd.perm, frame.perm);
+                assert_eq!(bits(simd.origin_perm), bits(frame.origin_perm));
+                assert_eq!(bits(simd.shear), bits(frame.shear));
+                let valid = chunk
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, r)| r.is_valid())
+                    .fold(0u64, |m, (i, _)| m | 1 << i);
+                assert_eq!(
+                    WatertightPacket::<C>::from_packet(&packet, valid).is_some(),
+                    WatertightPacket::<C>::new(chunk, valid).is_some(),
+                    "{chunk:?}"
+                );
                 let mut hits = PacketHits::<C>::default();
                 // The same triangles in packs of four, for the kernel that reads packs.
                 let ids: Vec<u32> = (0..tris.len() as u32).collect();

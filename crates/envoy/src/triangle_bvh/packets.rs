@@ -60,8 +60,9 @@ struct Packet<'a, C: Float, L: Float, const P: usize, const ANY: bool> {
     /// Per lane: the hit triangle (`u32::MAX`: none yet) and its place in leaf order.
     prim: C::Index,
     key: C::Index,
-    /// Valid rays prepared for the pack kernel (single-lane tests, single-ray walks and the
-    /// packet kernel's frame), each when first needed ([`Packet::prepare`]).
+    /// Valid rays prepared for the pack kernel (single-lane tests and single-ray walks), each
+    /// when first needed ([`Packet::prepare`]). The packet kernel's frame is made over the
+    /// packet at once ([`WatertightPacket::from_packet`]).
     prepared: [Option<PreparedRay>; 16],
     _pack_lanes: std::marker::PhantomData<L>,
 }
@@ -483,16 +484,7 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
             let (first, count) = (first as u32, count as u32);
             let as_packet = n_active > max_single_leaf_lanes(C::WIDTH);
             if as_packet && frame.is_none() {
-                let mut l = group;
-                while l != 0 {
-                    let i = l.trailing_zeros() as usize;
-                    l &= l - 1;
-                    p.prepare(i);
-                }
-                frame = Some(WatertightPacket::<C>::from_prepared(
-                    &p.prepared[..p.rays.len()],
-                    group,
-                ));
+                frame = Some(WatertightPacket::<C>::from_packet(&p.packet, group));
             }
             match &frame {
                 Some(Some(f)) if as_packet => {
@@ -628,8 +620,8 @@ fn trace_group<B, C, L, const P: usize, const ANY: bool, Cn>(
 /// `fl(fl(P − o)·d)`; rounding is monotone, so evaluating the same expression at the ends of
 /// the intervals bounds it exactly, without slack: the least entry distance is at the origin
 /// end farthest along the direction (`o_hi` for a positive direction), at either end of `d`;
-/// the greatest exit distance at the other origin end. A child whose greatest entry bound
-/// exceeds its least exit bound is missed by every lane. No NaN arises for a real child (its
+/// the greatest exit distance at the other origin end. A child whose least entry distance
+/// exceeds its greatest exit distance (or the group's largest `tmax`) is missed by every lane. No NaN arises for a real child (its
 /// planes and `o` are finite, `d` is finite and non-zero); an empty slot's infinite planes
 /// give a NaN or a miss, and are culled either way.
 struct Frustum<B> {

@@ -121,6 +121,29 @@ pub trait Float: Lane + Debug + PartialEq {
         Self::Mask::from_bitmask(bits)
     }
 
+    /// Rows of eight values (records such as rays) turned into eight vectors, one per column:
+    /// lane `i` of result `c` is `rows[i][c]`, and lanes past the last row are 0. `self` is
+    /// evidence of the ISA as in [`Float::load_array_like`]. Panics when there are more rows
+    /// than lanes. A full AVX row set is 8 loads and 24 shuffles, where inserting value by
+    /// value takes two instructions per value.
+    #[inline(always)]
+    fn transpose_rows_like(self, rows: &[[f32; 8]]) -> [Self; 8] {
+        assert!(
+            rows.len() <= Self::WIDTH,
+            "{} rows for {} lanes",
+            rows.len(),
+            Self::WIDTH
+        );
+        let zero = self.splat_like(0.0).to_array();
+        let mut cols = [zero; 8];
+        for (i, row) in rows.iter().enumerate() {
+            for (c, &x) in cols.iter_mut().zip(row) {
+                c.as_mut()[i] = x;
+            }
+        }
+        cols.map(|c| self.load_array_like(&c))
+    }
+
     /// The first `WIDTH` bytes of `b` as lanes (`b[i] as f32`, exact), taking `self` as
     /// evidence of the ISA like [`Float::load_array_like`]; panics when `b` is shorter. One
     /// zero-extend and one convert for the native types: how quantised boxes are decoded.

@@ -584,6 +584,57 @@ impl Float for F32x8Avx {
         // `self` exists, so AVX2 was checked (the type's SAFETY note).
         M32x8Avx::from_bitmask_checked(bits)
     }
+    #[inline(always)]
+    fn transpose_rows_like(self, rows: &[[f32; 8]]) -> [Self; 8] {
+        let Ok(rows) = <&[[f32; 8]; 8]>::try_from(rows) else {
+            // A partial set: value by value (the trait's form).
+            assert!(rows.len() <= 8, "{} rows for 8 lanes", rows.len());
+            let mut cols = [[0.0f32; 8]; 8];
+            for (i, row) in rows.iter().enumerate() {
+                for (c, &x) in cols.iter_mut().zip(row) {
+                    c[i] = x;
+                }
+            }
+            return cols.map(|c| self.load_array_like(&c));
+        };
+        // SAFETY: `self` exists, so AVX was checked (the type's SAFETY note); each row is 32
+        // readable bytes and `loadu` is unaligned.
+        unsafe {
+            let r = rows.map(|row| _mm256_loadu_ps(row.as_ptr()));
+            // Pairs of rows interleaved, then quadruples, then the 128-bit halves exchanged:
+            // the usual 8×8 transpose.
+            let t = [
+                _mm256_unpacklo_ps(r[0], r[1]),
+                _mm256_unpackhi_ps(r[0], r[1]),
+                _mm256_unpacklo_ps(r[2], r[3]),
+                _mm256_unpackhi_ps(r[2], r[3]),
+                _mm256_unpacklo_ps(r[4], r[5]),
+                _mm256_unpackhi_ps(r[4], r[5]),
+                _mm256_unpacklo_ps(r[6], r[7]),
+                _mm256_unpackhi_ps(r[6], r[7]),
+            ];
+            let u = [
+                _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+                _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
+                _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+                _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
+                _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+                _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
+                _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+                _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
+            ];
+            [
+                Self(_mm256_permute2f128_ps::<0x20>(u[0], u[4])),
+                Self(_mm256_permute2f128_ps::<0x20>(u[1], u[5])),
+                Self(_mm256_permute2f128_ps::<0x20>(u[2], u[6])),
+                Self(_mm256_permute2f128_ps::<0x20>(u[3], u[7])),
+                Self(_mm256_permute2f128_ps::<0x31>(u[0], u[4])),
+                Self(_mm256_permute2f128_ps::<0x31>(u[1], u[5])),
+                Self(_mm256_permute2f128_ps::<0x31>(u[2], u[6])),
+                Self(_mm256_permute2f128_ps::<0x31>(u[3], u[7])),
+            ]
+        }
+    }
     const WIDTH: usize = 8;
     type Mask = M32x8Avx;
     type Index = [u32; 8];
@@ -1211,6 +1262,32 @@ mod tests {
         na.replace(0, 7.0).store(&mut out);
         assert_eq!(out[0], 7.0);
         assert_eq!(N::load(&out).extract(0), 7.0);
+    }
+
+    /// Rows transposed by the AVX shuffles equal the portable value-by-value transposition,
+    /// for full and partial row sets.
+    #[test]
+    fn avx_transposition_matches_portable() {
+        if !Isa::Avx2.is_available() {
+            return;
+        }
+        let rows: Vec<[f32; 8]> = (0..8)
+            .map(|i| core::array::from_fn(|c| (i * 8 + c) as f32 + 0.5 * (c as f32 - 3.0)))
+            .collect();
+        for n in 0..=8 {
+            let want = F32x8::splat(0.0)
+                .transpose_rows_like(&rows[..n])
+                .map(|v| v.to_array());
+            let got = F32x8Avx::splat(0.0)
+                .transpose_rows_like(&rows[..n])
+                .map(|v| v.to_array());
+            assert_eq!(got, want, "{n} rows");
+            for (c, col) in want.iter().enumerate() {
+                for (i, &x) in col.iter().enumerate() {
+                    assert_eq!(x, if i < n { rows[i][c] } else { 0.0 });
+                }
+            }
+        }
     }
 
     proptest! {

@@ -319,36 +319,20 @@ fn finite<C: Float>(x: C) -> C::Mask {
 }
 
 /// The packet of `rays` (at most `C::WIDTH`), every lane inactive (groups choose their lanes):
-/// [`RayPacket::new`]'s fields, transposed with plain loops. The reciprocal directions are one
-/// vector division (the same IEEE quotient per lane as the scalar one).
+/// [`RayPacket::new`]'s fields, each ray's eight values ([`Ray`] is eight `f32`) transposed
+/// into eight vectors. The reciprocal directions are one vector division (the same IEEE
+/// quotient per lane as the scalar one).
 #[inline(always)]
 fn transpose<C: Float>(proof: C, rays: &[Ray]) -> RayPacket<C> {
-    let zero = proof.to_array();
-    let mut cols = [zero; 8];
-    for (i, r) in rays.iter().enumerate() {
-        let v = [
-            r.origin.x, r.origin.y, r.origin.z, r.dir.x, r.dir.y, r.dir.z, r.tmin, r.tmax,
-        ];
-        for (c, x) in cols.iter_mut().zip(v) {
-            c.as_mut()[i] = x;
-        }
-    }
-    let dir = Vec3::new(
-        proof.load_array_like(&cols[3]),
-        proof.load_array_like(&cols[4]),
-        proof.load_array_like(&cols[5]),
-    );
+    let cols = proof.transpose_rows_like(bytemuck::cast_slice(rays));
+    let dir = Vec3::new(cols[3], cols[4], cols[5]);
     let one = proof.splat_like(1.0);
     RayPacket {
-        origin: Vec3::new(
-            proof.load_array_like(&cols[0]),
-            proof.load_array_like(&cols[1]),
-            proof.load_array_like(&cols[2]),
-        ),
+        origin: Vec3::new(cols[0], cols[1], cols[2]),
         dir,
         inv_dir: Vec3::new(one / dir.x, one / dir.y, one / dir.z),
-        tmin: proof.load_array_like(&cols[6]),
-        tmax: proof.load_array_like(&cols[7]),
+        tmin: cols[6],
+        tmax: cols[7],
         active: proof.mask_from_bitmask_like(0),
     }
 }

@@ -282,20 +282,28 @@ pub(super) fn trace_packet<B, C, L, const P: usize, const ANY: bool, Cn>(
         while walk.step(nodes, &mut q, counters, &mut stack) {}
         p.store_lane(i, &q);
     }
-    // Each vector stored once, then read lane by lane.
-    let (t, u, v) = (p.packet.tmax.to_array(), p.u.to_array(), p.v.to_array());
-    let (t, u, v) = (t.as_ref(), u.as_ref(), v.as_ref());
+    // Misses take `Hit::MISS`'s values in SIMD (its `prim`, `u32::MAX`, is already there),
+    // then each vector is stored once and read lane by lane with no branch per lane: at a
+    // silhouette, hits and misses alternate unpredictably.
     let prim = p.prim.as_ref();
+    let hit_bits = prim
+        .iter()
+        .enumerate()
+        .fold(0u64, |m, (i, &id)| m | u64::from(id != u32::MAX) << i);
+    let hit = proof.mask_from_bitmask_like(hit_bits);
+    let zero = proof.splat_like(0.0);
+    let t = C::select(hit, p.packet.tmax, proof.splat_like(Hit::MISS.t)).to_array();
+    let (u, v) = (
+        C::select(hit, p.u, zero).to_array(),
+        C::select(hit, p.v, zero).to_array(),
+    );
+    let (t, u, v) = (t.as_ref(), u.as_ref(), v.as_ref());
     for (i, hit) in hits.iter_mut().enumerate() {
-        *hit = if p.has_hit(i) {
-            Hit {
-                t: t[i],
-                prim: prim[i],
-                u: u[i],
-                v: v[i],
-            }
-        } else {
-            Hit::MISS
+        *hit = Hit {
+            t: t[i],
+            prim: prim[i],
+            u: u[i],
+            v: v[i],
         };
     }
 }

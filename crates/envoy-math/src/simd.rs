@@ -128,20 +128,7 @@ pub trait Float: Lane + Debug + PartialEq {
     /// value takes two instructions per value.
     #[inline(always)]
     fn transpose_rows_like(self, rows: &[[f32; 8]]) -> [Self; 8] {
-        assert!(
-            rows.len() <= Self::WIDTH,
-            "{} rows for {} lanes",
-            rows.len(),
-            Self::WIDTH
-        );
-        let zero = self.splat_like(0.0).to_array();
-        let mut cols = [zero; 8];
-        for (i, row) in rows.iter().enumerate() {
-            for (c, &x) in cols.iter_mut().zip(row) {
-                c.as_mut()[i] = x;
-            }
-        }
-        cols.map(|c| self.load_array_like(&c))
+        transpose_rows_by_value(self, rows)
     }
 
     /// The first `WIDTH` bytes of `b` as lanes (`b[i] as f32`, exact), taking `self` as
@@ -203,6 +190,26 @@ pub trait Float: Lane + Debug + PartialEq {
     fn reduce_min(self) -> f32;
     /// The largest lane, ignoring NaN lanes (`-inf` when all are NaN).
     fn reduce_max(self) -> f32;
+}
+
+/// [`Float::transpose_rows_like`] value by value: the trait's default, and the native types'
+/// form for a partial set of rows.
+#[inline(always)]
+pub(crate) fn transpose_rows_by_value<F: Float>(proof: F, rows: &[[f32; 8]]) -> [F; 8] {
+    assert!(
+        rows.len() <= F::WIDTH,
+        "{} rows for {} lanes",
+        rows.len(),
+        F::WIDTH
+    );
+    let zero = proof.splat_like(0.0).to_array();
+    let mut cols = [zero; 8];
+    for (i, row) in rows.iter().enumerate() {
+        for (c, &x) in cols.iter_mut().zip(row) {
+            c.as_mut()[i] = x;
+        }
+    }
+    cols.map(|c| proof.load_array_like(&c))
 }
 
 impl Mask for bool {

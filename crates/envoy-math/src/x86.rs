@@ -588,14 +588,7 @@ impl Float for F32x8Avx {
     fn transpose_rows_like(self, rows: &[[f32; 8]]) -> [Self; 8] {
         let Ok(rows) = <&[[f32; 8]; 8]>::try_from(rows) else {
             // A partial set: value by value (the trait's form).
-            assert!(rows.len() <= 8, "{} rows for 8 lanes", rows.len());
-            let mut cols = [[0.0f32; 8]; 8];
-            for (i, row) in rows.iter().enumerate() {
-                for (c, &x) in cols.iter_mut().zip(row) {
-                    c[i] = x;
-                }
-            }
-            return cols.map(|c| self.load_array_like(&c));
+            return crate::simd::transpose_rows_by_value(self, rows);
         };
         // SAFETY: `self` exists, so AVX was checked (the type's SAFETY note); each row is 32
         // readable bytes and `loadu` is unaligned.

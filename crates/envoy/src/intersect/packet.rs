@@ -631,6 +631,11 @@ mod tests {
         (rays, tris, boxes)
     }
 
+    /// The lanes of `x` as bits, for exact comparisons.
+    fn lane_bits<C: Float>(x: C) -> Vec<u32> {
+        x.to_array().as_ref().iter().map(|f| f.to_bits()).collect()
+    }
+
     fn check<C: Float>() {
         let lanes = C::WIDTH;
         let (rays, tris, boxes) = cases(lanes as u64);
@@ -693,15 +698,7 @@ mod tests {
                 // The frame made over the packet's lanes at once is the same, bit for bit; and
                 // lanes of two permutations give none either way.
                 let simd = WatertightPacket::<C>::from_packet(&packet, lanes).expect("one perm");
-                let bits = |v: Vec3<C>| {
-                    [v.x, v.y, v.z].map(|c| {
-                        c.to_array()
-                            .as_ref()
-                            .iter()
-                            .map(|f| f.to_bits())
-                            .collect::<Vec<_>>()
-                    })
-                };
+                let bits = |v: Vec3<C>| [v.x, v.y, v.z].map(lane_bits);
                 assert_eq!(simd.perm, frame.perm);
                 assert_eq!(bits(simd.origin_perm), bits(frame.origin_perm));
                 assert_eq!(bits(simd.shear), bits(frame.shear));
@@ -728,15 +725,7 @@ mod tests {
                     let in_pack =
                         watertight_packet_hits_in_pack(&packet, &frame, &packs[k / 4], k % 4);
                     assert_eq!(direct.0.bitmask(), in_pack.0.bitmask(), "triangle {k}");
-                    let bits = |(_, t, u, v): (C::Mask, C, C, C)| {
-                        [t, u, v].map(|x| {
-                            x.to_array()
-                                .as_ref()
-                                .iter()
-                                .map(|f| f.to_bits())
-                                .collect::<Vec<_>>()
-                        })
-                    };
+                    let bits = |(_, t, u, v): (C::Mask, C, C, C)| [t, u, v].map(lane_bits);
                     let hit = direct.0.bitmask();
                     for (a, b) in bits(direct).iter().zip(&bits(in_pack)) {
                         for i in 0..C::WIDTH {

@@ -103,6 +103,33 @@ pub(crate) fn build_into(
     std::mem::swap(&mut out.prim_indices, ids);
 }
 
+/// Builds, on the calling thread, the binned subtree over `boxes` and `ids` (same order, both
+/// reordered into leaf order) whose root is `nodes[index]` (already pushed), at `depth`; the
+/// rest of its nodes are appended, and its leaves index from `offset`. The spatial-split
+/// builder hands its small nodes, where it no longer tries spatial splits, to this.
+pub(crate) fn build_serial(
+    boxes: &mut [SimdBox],
+    ids: &mut [u32],
+    options: &BuildOptions,
+    depth: u32,
+    offset: u32,
+    index: usize,
+    nodes: &mut Vec<Bvh2Node>,
+) {
+    let node = NodeInfo::of(boxes);
+    let ctx = Context { options };
+    let mut bins = Bins::new();
+    ctx.serial(
+        Prims { boxes, ids },
+        node,
+        offset,
+        depth,
+        index,
+        nodes,
+        &mut bins,
+    );
+}
+
 /// A built part of the tree: either a flat run of nodes with local indices (root at 0), or a
 /// split whose two children were built by separate tasks.
 enum Fragment {

@@ -69,8 +69,15 @@
 //!
 //! The trace rates stay within the run-to-run noise throughout; the SAH cost rises slowly.
 //! The default, 256, keeps it within 1% of trying everywhere at under half the build time.
+//!
+//! Below `min_refs` (or once a node's duplicate budget is spent) no node can try a spatial
+//! split any more, so the rest of the subtree is handed to the `binned` builder's serial
+//! recursion (`Builder::object_splits_only`), whose object splits are several times cheaper
+//! than this module's general ones: a whole `TriangleBvh` build into BVH8, one thread, sponza
+//! 170 → 132 ms and the bunny 163 → 126 ms (one run each), SAH costs within ±0.5%.
 
 use super::BuildOptions;
+use super::binned::{self, SimdBox};
 use crate::TriangleMesh;
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Vec3};
@@ -529,6 +536,9 @@ impl<S: Splitter> Builder<'_, S> {
 
     /// The recursion below the task level: writes node `slot` of `out` and its subtree.
     fn serial(&self, refs: Vec<Ref>, extra: usize, depth: u32, slot: usize, out: &mut Bvh2) {
+        if refs.len() < self.options.sbvh.min_refs || extra == 0 {
+            return self.object_splits_only(&refs, depth, slot, out);
+        }
         let (bounds, centres) = extents(&refs);
         let decision = self.decide(&refs, &bounds, &centres, extra, depth);
         if let Decision::Leaf = decision {
@@ -543,6 +553,25 @@ impl<S: Splitter> Builder<'_, S> {
         out.nodes.extend([Bvh2Node::leaf(Aabb::EMPTY, 0, 1); 2]);
         self.serial(l, el, depth + 1, first, out);
         self.serial(r, er, depth + 1, first + 1, out);
+    }
+
+    /// Builds the subtree over `refs` with object splits only, as the `binned` builder does:
+    /// no node below this one may try a spatial split (too few references, or no duplicates
+    /// left), and `binned`'s object splits are several times faster than [`Builder::decide`]'s.
+    fn object_splits_only(&self, refs: &[Ref], depth: u32, slot: usize, out: &mut Bvh2) {
+        let mut boxes: Vec<SimdBox> = refs.iter().map(|r| SimdBox::from_aabb(&r.bounds)).collect();
+        let offset = out.prim_indices.len();
+        out.prim_indices.extend(refs.iter().map(|r| r.id));
+        let ids = &mut out.prim_indices[offset..];
+        binned::build_serial(
+            &mut boxes,
+            ids,
+            self.options,
+            depth,
+            offset as u32,
+            slot,
+            &mut out.nodes,
+        );
     }
 
     /// Chooses between a leaf, the best object split and the best spatial split.

@@ -44,8 +44,9 @@
 //!   once for both sweeps (more instructions: the scratch array's initialisation).
 
 use super::BuildOptions;
+use super::simd_box::{F4, SimdBox};
 use crate::bvh::{Bvh2, Bvh2Node};
-use envoy_math::{Aabb, Float, Lane, Mask, Vec3};
+use envoy_math::{Aabb, Float, Lane, Mask};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -236,85 +237,6 @@ const PARALLEL_PLACE: usize = 1 << 14;
 
 struct Context<'a> {
     options: &'a BuildOptions,
-}
-
-/// Four `f32` lanes, of which the builder uses three (x, y, z; the fourth stays 0): one SSE
-/// register on x86-64 (SSE2 is part of the base ISA, so no run-time dispatch is needed), the
-/// portable type elsewhere. Every operation below is one vector instruction on x86-64, so a
-/// box union is two instructions instead of six.
-#[cfg(target_arch = "x86_64")]
-type F4 = envoy_math::x86::F32x4Sse;
-#[cfg(not(target_arch = "x86_64"))]
-type F4 = envoy_math::F32x4;
-
-/// A box as the builder stores it: the minimum corner and the *negated* maximum corner, so
-/// that the union of two boxes is a single lane-wise minimum over both halves (the trick of
-/// Embree's and tinybvh's binning). The empty box is all +∞. 32 bytes, one per primitive.
-#[derive(Clone, Copy, Debug)]
-#[repr(C, align(32))]
-pub(crate) struct SimdBox {
-    lo: F4,
-    neg_hi: F4,
-}
-
-impl SimdBox {
-    /// The empty box (+∞ everywhere).
-    #[inline(always)]
-    pub(crate) fn empty() -> Self {
-        Self {
-            lo: F4::splat(f32::INFINITY),
-            neg_hi: F4::splat(f32::INFINITY),
-        }
-    }
-
-    #[inline(always)]
-    pub(crate) fn from_aabb(b: &Aabb) -> Self {
-        Self {
-            lo: F4::from_array([b.min.x, b.min.y, b.min.z, 0.0]),
-            neg_hi: F4::from_array([-b.max.x, -b.max.y, -b.max.z, 0.0]),
-        }
-    }
-
-    #[inline(always)]
-    pub(crate) fn to_aabb(self) -> Aabb {
-        let (l, h) = (self.lo.to_array(), (-self.neg_hi).to_array());
-        Aabb::new(Vec3::new(l[0], l[1], l[2]), Vec3::new(h[0], h[1], h[2]))
-    }
-
-    /// Twice the box centre (`min + max`): centres are only compared and binned, so the
-    /// halving is never needed.
-    #[inline(always)]
-    fn centre2(&self) -> F4 {
-        self.lo - self.neg_hi
-    }
-
-    #[inline(always)]
-    pub(crate) fn union(self, o: Self) -> Self {
-        Self {
-            lo: self.lo.fast_min(o.lo),
-            neg_hi: self.neg_hi.fast_min(o.neg_hi),
-        }
-    }
-
-    #[inline(always)]
-    fn grow(&mut self, p: F4) {
-        self.lo = self.lo.fast_min(p);
-        self.neg_hi = self.neg_hi.fast_min(-p);
-    }
-
-    /// `max − min` per axis.
-    #[inline(always)]
-    fn extent(&self) -> F4 {
-        -self.neg_hi - self.lo
-    }
-
-    /// Half the surface area (`SahCost`'s unit); 0 for the empty box.
-    #[inline(always)]
-    pub(crate) fn half_area(&self) -> f32 {
-        let e = self.extent().to_array();
-        let a = e[0] * e[1] + e[1] * e[2] + e[2] * e[0];
-        if e[0] >= 0.0 { a } else { 0.0 }
-    }
 }
 
 /// A node's primitives: their boxes and, in the same order, their ids.

@@ -27,6 +27,7 @@ pub mod ploc;
 pub mod radix_sort;
 pub mod sah;
 pub mod sbvh;
+pub(crate) mod simd_box;
 pub mod trbvh;
 
 pub use lbvh::{LbvhTimings, LbvhTree};

@@ -51,7 +51,12 @@
 //! took sponza from 520 / 528 to 402 / 397 ms and the bunny from 714 / 705 to 534 / 539 ms
 //! (two alternating runs), with the same trees' SAH costs. The chopped binning written out
 //! per axis too, so that the clip inlines with its axis known (`chop`): sponza 410 / 411 →
-//! 379 / 379 ms, the bunny 556 → 511–514 ms.
+//! 379 / 379 ms, the bunny 556 → 511–514 ms. Later, with the small nodes built by `binned`
+//! (below), the clip and the slabs' boxes moved into SSE lanes (`SimdBox`: a union is two
+//! `minps`) and each reference's slabs found by arithmetic instead of two binary searches
+//! (`slab_span`): whole BVH8 builds, one thread, sponza 132 → 96–106 → 85–87 ms and the
+//! bunny 126 → 131 → 89–90 ms (timing example, then `envoy-bench --rays none`: sponza 86.9
+//! ms against Embree HIGH's 107.1, the bunny 90.0 against 130.5), the same trees.
 //!
 //! **Where spatial splits are tried** ([`SbvhOptions::min_refs`]). The paper tries them at
 //! every node that passes the overlap test, and the chopped binning then dominated even on
@@ -77,10 +82,11 @@
 //! 170 → 132 ms and the bunny 163 → 126 ms (one run each), SAH costs within ±0.5%.
 
 use super::BuildOptions;
-use super::binned::{self, SimdBox};
+use super::binned;
+use super::simd_box::{F4, SimdBox};
 use crate::TriangleMesh;
 use crate::bvh::{Bvh2, Bvh2Node};
-use envoy_math::{Aabb, Vec3};
+use envoy_math::{Aabb, Float, Lane, Vec3};
 use rayon::prelude::*;
 
 /// Object-split bins per axis.
@@ -129,25 +135,25 @@ pub(crate) trait Splitter: Sync {
     /// Fetches primitive `id`'s geometry.
     fn shape(&self, id: u32) -> Self::Shape;
     /// The boxes of the parts of `shape` within `bounds` on the low and high side of the plane
-    /// `axis = pos`, where `bounds.min[axis] < pos < bounds.max[axis]`. Each lies within
-    /// `bounds` and may be empty.
-    fn clip(shape: &Self::Shape, bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb);
+    /// `x[A] = pos`, where `bounds.min[A] < pos < bounds.max[A]`. Each lies within `bounds`
+    /// and may be empty. The axis is a constant so that each copy reads known lanes.
+    fn clip<const A: usize>(shape: &Self::Shape, bounds: &SimdBox, pos: f32) -> (SimdBox, SimdBox);
 }
 
 /// Splits triangles of a mesh: the exact parts of the triangle on either side.
 pub(crate) struct Triangles<'m, 'a>(pub(crate) &'m TriangleMesh<'a>);
 
 impl Splitter for Triangles<'_, '_> {
-    type Shape = [Vec3; 3];
+    type Shape = [F4; 3];
 
     #[inline(always)]
-    fn shape(&self, id: u32) -> [Vec3; 3] {
-        self.0.triangle(id as usize)
+    fn shape(&self, id: u32) -> [F4; 3] {
+        self.0.triangle(id as usize).map(point)
     }
 
     #[inline(always)]
-    fn clip(tri: &[Vec3; 3], bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
-        clip_triangle(tri, bounds, axis, pos)
+    fn clip<const A: usize>(tri: &[F4; 3], bounds: &SimdBox, pos: f32) -> (SimdBox, SimdBox) {
+        clip_triangle_on::<A>(tri, bounds, pos)
     }
 }
 
@@ -160,90 +166,78 @@ impl Splitter for Boxes {
     #[inline(always)]
     fn shape(&self, _: u32) {}
 
-    #[inline]
-    fn clip(_: &(), bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
-        half_spaces(bounds, axis, pos)
+    #[inline(always)]
+    fn clip<const A: usize>(_: &(), bounds: &SimdBox, pos: f32) -> (SimdBox, SimdBox) {
+        half_spaces::<A>(bounds, pos)
     }
 }
 
-/// `bounds` cut by the plane `axis = pos`: the low and the high part.
+/// A point in the builders' lane layout (the fourth lane 0, as in [`SimdBox::from_aabb`]).
 #[inline(always)]
-fn half_spaces(bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
-    let (mut lo_max, mut hi_min) = (bounds.max.to_array(), bounds.min.to_array());
-    lo_max[axis] = pos;
-    hi_min[axis] = pos;
-    (
-        Aabb::new(bounds.min, Vec3::from_array(lo_max)),
-        Aabb::new(Vec3::from_array(hi_min), bounds.max),
-    )
+fn point(p: Vec3) -> F4 {
+    F4::from_array([p.x, p.y, p.z, 0.0])
+}
+
+/// `bounds` cut by the plane `x[A] = pos`: the low and the high part.
+#[inline(always)]
+fn half_spaces<const A: usize>(bounds: &SimdBox, pos: f32) -> (SimdBox, SimdBox) {
+    (bounds.with_max::<A>(pos), bounds.with_min::<A>(pos))
 }
 
 /// The boxes of the parts of triangle `tri` within `bounds` on either side of the plane
-/// `axis = pos` (see the module docs on rounding).
-#[inline(always)]
-pub(crate) fn clip_triangle(tri: &[Vec3; 3], bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
-    // One copy per axis, so that every coordinate access below is to a known field: with the
-    // axis a run-time value, each went through a store and reload of the whole vector.
-    match axis {
-        0 => clip_triangle_on(tri, bounds, 0, pos),
-        1 => clip_triangle_on(tri, bounds, 1, pos),
-        _ => clip_triangle_on(tri, bounds, 2, pos),
-    }
+/// `axis = pos` (see the module docs on rounding): [`Splitter::clip`] for a run-time axis.
+#[cfg(test)]
+fn clip_triangle(tri: &[Vec3; 3], bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
+    let (tri, bounds) = (tri.map(point), SimdBox::from_aabb(bounds));
+    let (lo, hi) = match axis {
+        0 => clip_triangle_on::<0>(&tri, &bounds, pos),
+        1 => clip_triangle_on::<1>(&tri, &bounds, pos),
+        _ => clip_triangle_on::<2>(&tri, &bounds, pos),
+    };
+    (lo.to_aabb_or_empty(), hi.to_aabb_or_empty())
 }
 
-/// [`clip_triangle`]'s body, inlined into each of its per-axis copies.
+/// The triangle clip on axis `A`, in SSE lanes: each vertex and crossing point is added to a
+/// side with two lane-wise minima. (Written with `Aabb`s and a run-time axis, this was 70%
+/// of a build, most of it in moving coordinates between registers and memory.)
 #[inline(always)]
-fn clip_triangle_on(tri: &[Vec3; 3], bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
-    let (mut lo, mut hi) = (Aabb::EMPTY, Aabb::EMPTY);
+fn clip_triangle_on<const A: usize>(
+    tri: &[F4; 3],
+    bounds: &SimdBox,
+    pos: f32,
+) -> (SimdBox, SimdBox) {
+    let (mut lo, mut hi) = (SimdBox::empty(), SimdBox::empty());
+    let eps = F4::splat(8.0 * f32::EPSILON);
     for i in 0..3 {
         let (a, b) = (tri[i], tri[(i + 1) % 3]);
-        let (pa, pb) = (a[axis], b[axis]);
+        let (pa, pb) = (a.extract(A), b.extract(A));
         if pa <= pos {
-            lo = lo.grow_point(a);
+            lo.grow(a);
         }
         if pa >= pos {
-            hi = hi.grow_point(a);
+            hi.grow(a);
         }
         if (pa < pos && pos < pb) || (pb < pos && pos < pa) {
             // Where edge a→b crosses the plane, padded by a few ulps of its coordinates'
-            // magnitude: the lerp's rounding error is below that.
+            // magnitude (the lerp's rounding error is below that) and put on the plane.
             let t = (pos - pa) / (pb - pa);
-            let p = a + (b - a) * t;
-            let pad = a.abs().max(b.abs()) * (8.0 * f32::EPSILON);
-            let mut crossing = Aabb::new(p - pad, p + pad).to_plane(axis, pos);
-            crossing = crossing.union(Aabb::from_point(p).to_plane(axis, pos));
+            let p = a + (b - a) * F4::splat(t);
+            let pad = a.abs().fast_max(b.abs()) * eps;
+            let crossing = SimdBox {
+                lo: p - pad,
+                neg_hi: -(p + pad),
+            }
+            .with_min::<A>(pos)
+            .with_max::<A>(pos);
             lo = lo.union(crossing);
             hi = hi.union(crossing);
         }
     }
-    let (lo_space, hi_space) = half_spaces(bounds, axis, pos);
+    let (lo_space, hi_space) = half_spaces::<A>(bounds, pos);
     (
         lo.intersection(lo_space).or_empty(),
         hi.intersection(hi_space).or_empty(),
     )
-}
-
-/// Small box helpers local to clipping.
-trait ClipBox {
-    /// The box flattened onto the plane `axis = pos`.
-    fn to_plane(self, axis: usize, pos: f32) -> Self;
-    /// The box, or [`Aabb::EMPTY`] when it is invalid (so every empty box compares equal).
-    fn or_empty(self) -> Self;
-}
-
-impl ClipBox for Aabb {
-    #[inline(always)]
-    fn to_plane(self, axis: usize, pos: f32) -> Self {
-        let (mut lo, mut hi) = (self.min.to_array(), self.max.to_array());
-        lo[axis] = pos;
-        hi[axis] = pos;
-        Aabb::new(Vec3::from_array(lo), Vec3::from_array(hi))
-    }
-
-    #[inline(always)]
-    fn or_empty(self) -> Self {
-        if self.is_valid() { self } else { Aabb::EMPTY }
-    }
 }
 
 /// One reference: a primitive and a box holding (its part of) it; 32 bytes.
@@ -349,7 +343,7 @@ fn extents(refs: &[Ref]) -> (Aabb, Aabb) {
 /// count the references whose first / last slab is `k` (equal for object bins).
 #[derive(Clone)]
 struct Slabs<const B: usize> {
-    bounds: [[Aabb; B]; 3],
+    bounds: [[SimdBox; B]; 3],
     enter: [[u32; B]; 3],
     exit: [[u32; B]; 3],
 }
@@ -357,7 +351,7 @@ struct Slabs<const B: usize> {
 impl<const B: usize> Slabs<B> {
     fn new() -> Self {
         Self {
-            bounds: [[Aabb::EMPTY; B]; 3],
+            bounds: [[SimdBox::empty(); B]; 3],
             enter: [[0; B]; 3],
             exit: [[0; B]; 3],
         }
@@ -366,7 +360,7 @@ impl<const B: usize> Slabs<B> {
     fn merge(mut self, o: Self) -> Self {
         for axis in 0..3 {
             for k in 0..B {
-                self.bounds[axis][k] = self.bounds[axis][k].union_finite(o.bounds[axis][k]);
+                self.bounds[axis][k] = self.bounds[axis][k].union(o.bounds[axis][k]);
                 self.enter[axis][k] += o.enter[axis][k];
                 self.exit[axis][k] += o.exit[axis][k];
             }
@@ -380,19 +374,19 @@ impl<const B: usize> Slabs<B> {
     fn best(&self, used: usize, n: u32, extra: u32) -> Option<Plane> {
         let mut best: Option<Plane> = None;
         for axis in 0..3 {
-            let mut right = [(Aabb::EMPTY, 0u32); B];
-            let mut acc = (Aabb::EMPTY, 0u32);
+            let mut right = [(SimdBox::empty(), 0u32); B];
+            let mut acc = (SimdBox::empty(), 0u32);
             for k in (1..used).rev() {
                 acc = (
-                    acc.0.union_finite(self.bounds[axis][k]),
+                    acc.0.union(self.bounds[axis][k]),
                     acc.1 + self.exit[axis][k],
                 );
                 right[k] = acc;
             }
-            let mut left = (Aabb::EMPTY, 0u32);
+            let mut left = (SimdBox::empty(), 0u32);
             for (k, &(rbox, nr)) in right.iter().enumerate().take(used).skip(1) {
                 left = (
-                    left.0.union_finite(self.bounds[axis][k - 1]),
+                    left.0.union(self.bounds[axis][k - 1]),
                     left.1 + self.enter[axis][k - 1],
                 );
                 let nl = left.1;
@@ -424,8 +418,8 @@ struct Plane {
     k: usize,
     /// `SA(L)·N_L + SA(R)·N_R` in half-areas.
     cost: f32,
-    left: Aabb,
-    right: Aabb,
+    left: SimdBox,
+    right: SimdBox,
     counts: [u32; 2],
 }
 
@@ -458,35 +452,49 @@ impl Grid {
 }
 
 /// The slabs of a spatial grid a reference spans, from comparisons with the planes themselves
-/// (so that binning and partitioning agree to the bit): `first` is the number of planes at or
-/// below `lo`, `last` the number strictly below `hi` (at least `first`).
+/// (so that binning and partitioning agree to the bit): `first` is the number of inner planes
+/// at or below `lo`, `last` the number strictly below `hi` (at least `first`). `scale` is
+/// slabs per unit length: the slab is guessed by arithmetic and then corrected by comparing
+/// with the planes, almost always none or one step (two binary searches over the 15 planes
+/// had been a fifth of the chopped binning).
 #[inline(always)]
-fn slab_span(planes: &[f32; SPATIAL_BINS + 1], lo: f32, hi: f32) -> (usize, usize) {
-    let first = planes[1..SPATIAL_BINS].partition_point(|&p| p <= lo);
-    let last = planes[1..SPATIAL_BINS].partition_point(|&p| p < hi);
+fn slab_span(planes: &[f32; SPATIAL_BINS + 1], scale: f32, lo: f32, hi: f32) -> (usize, usize) {
+    let count = |x: f32, below: fn(f32, f32) -> bool| {
+        // `f32::max` turns a NaN guess (a flat axis) into 0; the cast saturates.
+        let mut k = (((x - planes[0]) * scale).max(0.0) as usize).min(SPATIAL_BINS - 1);
+        while k < SPATIAL_BINS - 1 && below(planes[k + 1], x) {
+            k += 1;
+        }
+        while k > 0 && !below(planes[k], x) {
+            k -= 1;
+        }
+        k
+    };
+    let first = count(lo, |p, x| p <= x);
+    let last = count(hi, |p, x| p < x);
     (first, last.max(first))
 }
 
-/// Clips reference `r` (of primitive `shape`) into each slab between `planes` on `axis` that
-/// it spans, adding the parts to `s` (the chopped binning of [`Builder::spatial_bins`]).
+/// Clips reference `r` (of primitive `shape`) into each slab between `planes` on axis `A`
+/// that it spans, adding the parts to `s` (the chopped binning of [`Builder::spatial_bins`]).
 #[inline(always)]
-fn chop<S: Splitter>(
+fn chop<S: Splitter, const A: usize>(
     s: &mut Slabs<SPATIAL_BINS>,
     shape: &S::Shape,
-    r: &Ref,
+    r: &SimdBox,
     planes: &[f32; SPATIAL_BINS + 1],
-    axis: usize,
+    scale: f32,
 ) {
-    let (first, last) = slab_span(planes, r.bounds.min[axis], r.bounds.max[axis]);
-    let mut rest = r.bounds;
+    let (first, last) = slab_span(planes, scale, r.min_at(A), r.max_at(A));
+    let mut rest = *r;
     for k in first..last {
-        let (lo, hi) = S::clip(shape, &rest, axis, planes[k + 1]);
-        s.bounds[axis][k] = s.bounds[axis][k].union_finite(lo);
+        let (lo, hi) = S::clip::<A>(shape, &rest, planes[k + 1]);
+        s.bounds[A][k] = s.bounds[A][k].union(lo);
         rest = hi;
     }
-    s.bounds[axis][last] = s.bounds[axis][last].union_finite(rest);
-    s.enter[axis][first] += 1;
-    s.exit[axis][last] += 1;
+    s.bounds[A][last] = s.bounds[A][last].union(rest);
+    s.enter[A][first] += 1;
+    s.exit[A][last] += 1;
 }
 
 /// What a node becomes.
@@ -592,7 +600,9 @@ impl<S: Splitter> Builder<'_, S> {
         let area = bounds.half_area();
         let mut best = object.map(Decision::Object);
         let mut best_cost = object.map_or(f32::INFINITY, |p| p.cost);
-        let overlap = object.map_or(f32::INFINITY, |p| p.left.intersection(p.right).half_area());
+        let overlap = object.map_or(f32::INFINITY, |p| {
+            p.left.intersection(p.right).or_empty().half_area()
+        });
         let extra = extra.min(u32::MAX as usize) as u32;
         let tried = n >= self.options.sbvh.min_refs;
         if tried && extra > 0 && area > 0.0 && overlap > self.min_overlap {
@@ -630,9 +640,10 @@ impl<S: Splitter> Builder<'_, S> {
             let mut s = Slabs::<OBJECT_BINS>::new();
             for r in chunk {
                 let c = r.bounds.center();
+                let b = SimdBox::from_aabb(&r.bounds);
                 for axis in 0..3 {
                     let k = grid.bin(c[axis], axis);
-                    s.bounds[axis][k] = s.bounds[axis][k].union_finite(r.bounds);
+                    s.bounds[axis][k] = s.bounds[axis][k].union(b);
                     s.enter[axis][k] += 1;
                     s.exit[axis][k] += 1;
                 }
@@ -648,14 +659,15 @@ impl<S: Splitter> Builder<'_, S> {
         refs: &[Ref],
         planes: &[[f32; SPATIAL_BINS + 1]; 3],
     ) -> Slabs<SPATIAL_BINS> {
+        let scales = planes.map(|p| SPATIAL_BINS as f32 / (p[SPATIAL_BINS] - p[0]));
         let fill = |chunk: &[Ref]| {
             let mut s = Slabs::<SPATIAL_BINS>::new();
             for r in chunk {
                 let shape = self.splitter.shape(r.id);
-                // Written out per axis so that each copy clips along a known axis.
-                chop::<S>(&mut s, &shape, r, &planes[0], 0);
-                chop::<S>(&mut s, &shape, r, &planes[1], 1);
-                chop::<S>(&mut s, &shape, r, &planes[2], 2);
+                let b = SimdBox::from_aabb(&r.bounds);
+                chop::<S, 0>(&mut s, &shape, &b, &planes[0], scales[0]);
+                chop::<S, 1>(&mut s, &shape, &b, &planes[1], scales[1]);
+                chop::<S, 2>(&mut s, &shape, &b, &planes[2], scales[2]);
             }
             s
         };
@@ -735,17 +747,23 @@ impl<S: Splitter> Builder<'_, S> {
             if r.bounds.min[axis] >= pos {
                 return (Aabb::EMPTY, r.bounds);
             }
-            let only_left = p.left.union_finite(r.bounds).half_area() * nl + ar * (nr - 1.0);
-            let only_right = al * (nl - 1.0) + p.right.union_finite(r.bounds).half_area() * nr;
+            let b = SimdBox::from_aabb(&r.bounds);
+            let only_left = p.left.union(b).half_area() * nl + ar * (nr - 1.0);
+            let only_right = al * (nl - 1.0) + p.right.union(b).half_area() * nr;
             if only_left < split_cost && only_left <= only_right {
                 return (r.bounds, Aabb::EMPTY);
             }
             if only_right < split_cost {
                 return (Aabb::EMPTY, r.bounds);
             }
-            let (lo, hi) = S::clip(&self.splitter.shape(r.id), &r.bounds, axis, pos);
+            let shape = self.splitter.shape(r.id);
+            let (lo, hi) = match axis {
+                0 => S::clip::<0>(&shape, &b, pos),
+                1 => S::clip::<1>(&shape, &b, pos),
+                _ => S::clip::<2>(&shape, &b, pos),
+            };
             match (lo.is_valid(), hi.is_valid()) {
-                (true, true) => (lo, hi),
+                (true, true) => (lo.to_aabb(), hi.to_aabb()),
                 // Clipping found nothing of the triangle on one side: keep it whole on the other.
                 (true, false) => (r.bounds, Aabb::EMPTY),
                 _ => (Aabb::EMPTY, r.bounds),

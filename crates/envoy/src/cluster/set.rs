@@ -23,7 +23,7 @@
 
 use super::Partitioning;
 use crate::TriangleMesh;
-use crate::build::binned::SimdBox;
+use crate::build::simd_box::SimdBox;
 use crate::bvh::{Bvh2, Bvh2Node, ChildRef, CollapseOptions, WideBvh, WideNode, collapse_into};
 use crate::intersect::TrianglePack;
 use crate::triangle_bvh::wide::{WideTriangles, write_packs};

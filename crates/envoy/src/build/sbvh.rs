@@ -75,6 +75,14 @@
 //! The trace rates stay within the run-to-run noise throughout; the SAH cost rises slowly.
 //! The default, 256, keeps it within 1% of trying everywhere at under half the build time.
 //!
+//! A second test comes from Embree's spatial-split builder ([`SbvhOptions::node_overlap`]):
+//! the object split's children must also overlap by at least a tenth of the *node's* area.
+//! Measured with the changes below in place (`envoy-bench --rays primary,incoherent --count
+//! 500000 --threads 1`, two runs each): sponza 86.5 / 86.9 → 84.3 / 81.7 ms at SAH 56.68 →
+//! 56.44, the bunny 90.0 / 88.7 → 75.4 / 74.0 ms at 31.25 → 31.27, trace rates within the
+//! runs' noise (sponza primary 19.93 / 20.12 → 20.07 / 20.30 Mrays/s). A fifth instead of a
+//! tenth was faster still (72 and 54–59 ms) at SAH 56.83 and 31.31.
+//!
 //! Below `min_refs` (or once a node's duplicate budget is spent) no node can try a spatial
 //! split any more, so the rest of the subtree is handed to the `binned` builder's serial
 //! recursion (`Builder::object_splits_only`), whose object splits are several times cheaper
@@ -114,16 +122,23 @@ pub struct SbvhOptions {
     /// every node that has two). Chopping every reference into slabs is most of a node's cost,
     /// and a small node's references are small: see the module documentation for the trade.
     pub min_refs: usize,
+    /// Spatial splits are tried at a node only where its best object split's children overlap
+    /// by at least this fraction of the node's own surface area (Embree's test, with its
+    /// value 0.1 as the default; 0 drops the test). Where they overlap less, a spatial split
+    /// could gain little, and trying one (chopping every reference) is most of a node's cost.
+    pub node_overlap: f32,
 }
 
 impl Default for SbvhOptions {
     /// `α = 10⁻⁵` (the paper's recommendation), at most 1.3 references per triangle, and
-    /// spatial splits tried at nodes of 256 references or more.
+    /// spatial splits tried at nodes of 256 references or more whose object split's children
+    /// overlap by a tenth of the node's area.
     fn default() -> Self {
         Self {
             alpha: 1e-5,
             max_duplication: 1.3,
             min_refs: 256,
+            node_overlap: 0.1,
         }
     }
 }
@@ -605,6 +620,7 @@ impl<S: Splitter> Builder<'_, S> {
         });
         let extra = extra.min(u32::MAX as usize) as u32;
         let tried = n >= self.options.sbvh.min_refs;
+        let tried = tried && overlap >= self.options.sbvh.node_overlap * area;
         if tried && extra > 0 && area > 0.0 && overlap > self.min_overlap {
             let planes = slab_planes(bounds);
             if let Some(p) = self
@@ -945,6 +961,7 @@ mod tests {
                 SbvhOptions {
                     max_duplication,
                     min_refs: 0,
+                    node_overlap: 0.0,
                     ..SbvhOptions::default()
                 },
             );
@@ -977,6 +994,7 @@ mod tests {
                 alpha: 0.0,
                 max_duplication: 2.0,
                 min_refs: 0,
+                node_overlap: 0.0,
             },
         );
         assert!(bvh.bvh().prim_indices.len() > mesh.triangle_count());
@@ -990,6 +1008,7 @@ mod tests {
                     alpha: 0.0,
                     max_duplication: 2.0,
                     min_refs: 0,
+                    node_overlap: 0.0,
                 },
                 ..BuildOptions::with_builder(Builder::Sbvh)
             };
@@ -1018,6 +1037,7 @@ mod tests {
                         alpha,
                         max_duplication: 1.5,
                         min_refs: 0,
+                        node_overlap: 0.0,
                     },
                     ..BuildOptions::with_builder(Builder::Sbvh)
                 };

@@ -543,6 +543,7 @@ pub fn option_variants_for(builder: Builder) -> Vec<BuildOptions> {
                     alpha,
                     max_duplication,
                     min_refs: 0,
+                    node_overlap: 0.0,
                 },
                 layout: Layout::ALL[i % Layout::ALL.len()],
                 max_leaf_size: if i == 0 { 2 } else { 8 },

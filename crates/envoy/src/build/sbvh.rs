@@ -722,12 +722,20 @@ impl<S: Splitter> Builder<'_, S> {
             }
             Decision::Object(p) => {
                 let grid = Grid::new(centres, n.clamp(2, OBJECT_BINS));
-                let left = |r: &Ref| grid.bin(r.bounds.center()[p.axis], p.axis) < p.k;
-                if n >= PARALLEL_NODE {
-                    refs.par_iter().partition(|r| left(r))
-                } else {
-                    refs.iter().partition(|r| left(r))
+                // One pass into two vectors of the sizes the bins counted. (Rayon's parallel
+                // `partition`, collecting through lists of vectors, was 13% of a build of the
+                // 1M-triangle sphere on one thread.)
+                let (mut l, mut r) = (
+                    Vec::with_capacity(p.counts[0] as usize),
+                    Vec::with_capacity(p.counts[1] as usize),
+                );
+                for x in refs {
+                    match grid.bin(x.bounds.center()[p.axis], p.axis) < p.k {
+                        true => l.push(x),
+                        false => r.push(x),
+                    }
                 }
+                (l, r)
             }
             Decision::Spatial(p, pos) => self.spatial_partition(refs, &p, pos),
         };
@@ -785,27 +793,29 @@ impl<S: Splitter> Builder<'_, S> {
                 _ => (Aabb::EMPTY, r.bounds),
             }
         };
-        let side = |parts: &[(Aabb, Aabb)], refs: &[Ref], high: bool| -> Vec<Ref> {
-            parts
-                .iter()
-                .zip(refs)
-                .filter_map(|(&(lo, hi), r)| {
-                    let b = if high { hi } else { lo };
-                    b.is_valid().then_some(Ref {
-                        bounds: b,
-                        id: r.id,
-                    })
-                })
-                .collect()
+        // Each side at most as large as the bins counted (unsplitting only removes).
+        let mut l = Vec::with_capacity(p.counts[0] as usize);
+        let mut r = Vec::with_capacity(p.counts[1] as usize);
+        let mut push = |(lo, hi): (Aabb, Aabb), id: u32| {
+            if lo.is_valid() {
+                l.push(Ref { bounds: lo, id });
+            }
+            if hi.is_valid() {
+                r.push(Ref { bounds: hi, id });
+            }
         };
         if refs.len() >= PARALLEL_NODE {
+            // The clipping in parallel; the parts then go to their sides in order.
             let parts: Vec<(Aabb, Aabb)> = refs.par_iter().with_min_len(CHUNK).map(place).collect();
-            let (l, r) = rayon::join(|| side(&parts, &refs, false), || side(&parts, &refs, true));
-            (l, r)
+            for (part, x) in parts.into_iter().zip(&refs) {
+                push(part, x.id);
+            }
         } else {
-            let parts: Vec<(Aabb, Aabb)> = refs.iter().map(place).collect();
-            (side(&parts, &refs, false), side(&parts, &refs, true))
+            for x in &refs {
+                push(place(x), x.id);
+            }
         }
+        (l, r)
     }
 }
 

@@ -83,6 +83,14 @@
 //! runs' noise (sponza primary 19.93 / 20.12 → 20.07 / 20.30 Mrays/s). A fifth instead of a
 //! tenth was faster still (72 and 54–59 ms) at SAH 56.83 and 31.31.
 //!
+//! **Which axes are chopped.** Only two: the node's longest axis and the axis of its best
+//! object split (one when they agree). Measured against chopping all three (`envoy-bench
+//! --rays primary,incoherent --count 500000 --threads 1`, two alternating runs each): sponza
+//! 81 / 80 → 59 / 59 ms, the bunny 71 / 73 → 52 / 55 ms, the 1M-triangle sphere 889 / 972 →
+//! 713 / 742 ms, with the *same* SAH costs to two decimals (56.44, 31.27, 47.27) and trace
+//! rates within the noise. The longest axis alone was faster again (sponza 50–55 ms, sphere
+//! 654–679 ms) but cost sponza 1% of SAH (56.98).
+//!
 //! Below `min_refs` (or once a node's duplicate budget is spent) no node can try a spatial
 //! split any more, so the rest of the subtree is handed to the `binned` builder's serial
 //! recursion (`Builder::object_splits_only`), whose object splits are several times cheaper
@@ -623,9 +631,20 @@ impl<S: Splitter> Builder<'_, S> {
         let tried = tried && overlap >= self.options.sbvh.node_overlap * area;
         if tried && extra > 0 && area > 0.0 && overlap > self.min_overlap {
             let planes = slab_planes(bounds);
-            if let Some(p) = self
-                .spatial_bins(refs, &planes)
-                .best(SPATIAL_BINS, n as u32, extra)
+            // Only on the node's longest axis and the best object split's: see the module
+            // documentation (the other axis practically never had the best spatial split).
+            let e = bounds.extent();
+            let longest = if e.x >= e.y && e.x >= e.z {
+                0
+            } else if e.y >= e.z {
+                1
+            } else {
+                2
+            };
+            let axes = (1 << longest) | object.map_or(0, |p| 1 << p.axis);
+            if let Some(p) =
+                self.spatial_bins(refs, &planes, axes)
+                    .best(SPATIAL_BINS, n as u32, extra)
                 && p.cost < best_cost
             {
                 best_cost = p.cost;
@@ -669,11 +688,13 @@ impl<S: Splitter> Builder<'_, S> {
         self.fill(refs, fill)
     }
 
-    /// Spatial slabs: each reference clipped into every slab it spans (chopped binning).
+    /// Spatial slabs on the axes in the bit mask `axes`: each reference clipped into every slab
+    /// it spans (chopped binning).
     fn spatial_bins(
         &self,
         refs: &[Ref],
         planes: &[[f32; SPATIAL_BINS + 1]; 3],
+        axes: u32,
     ) -> Slabs<SPATIAL_BINS> {
         let scales = planes.map(|p| SPATIAL_BINS as f32 / (p[SPATIAL_BINS] - p[0]));
         let fill = |chunk: &[Ref]| {
@@ -681,9 +702,15 @@ impl<S: Splitter> Builder<'_, S> {
             for r in chunk {
                 let shape = self.splitter.shape(r.id);
                 let b = SimdBox::from_aabb(&r.bounds);
-                chop::<S, 0>(&mut s, &shape, &b, &planes[0], scales[0]);
-                chop::<S, 1>(&mut s, &shape, &b, &planes[1], scales[1]);
-                chop::<S, 2>(&mut s, &shape, &b, &planes[2], scales[2]);
+                if axes & 1 != 0 {
+                    chop::<S, 0>(&mut s, &shape, &b, &planes[0], scales[0]);
+                }
+                if axes & 2 != 0 {
+                    chop::<S, 1>(&mut s, &shape, &b, &planes[1], scales[1]);
+                }
+                if axes & 4 != 0 {
+                    chop::<S, 2>(&mut s, &shape, &b, &planes[2], scales[2]);
+                }
             }
             s
         };

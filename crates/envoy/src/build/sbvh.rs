@@ -749,19 +749,23 @@ impl<S: Splitter> Builder<'_, S> {
             }
             Decision::Object(p) => {
                 let grid = Grid::new(centres, n.clamp(2, OBJECT_BINS));
-                // One pass into two vectors of the sizes the bins counted. (Rayon's parallel
-                // `partition`, collecting through lists of vectors, was 13% of a build of the
-                // 1M-triangle sphere on one thread.)
-                let (mut l, mut r) = (
-                    Vec::with_capacity(p.counts[0] as usize),
-                    Vec::with_capacity(p.counts[1] as usize),
-                );
-                for x in refs {
-                    match grid.bin(x.bounds.center()[p.axis], p.axis) < p.k {
-                        true => l.push(x),
-                        false => r.push(x),
+                // One stable pass: the left side is compacted in place, so that only the right
+                // side needs fresh memory (whose pages the kernel must clear), sized from the
+                // bins' count. (Rayon's parallel `partition`, collecting through lists of
+                // vectors, was 13% of a build of the 1M-triangle sphere on one thread.)
+                let mut l = refs;
+                let mut r = Vec::with_capacity(p.counts[1] as usize);
+                let mut kept = 0;
+                for i in 0..l.len() {
+                    let x = l[i];
+                    if grid.bin(x.bounds.center()[p.axis], p.axis) < p.k {
+                        l[kept] = x;
+                        kept += 1;
+                    } else {
+                        r.push(x);
                     }
                 }
+                l.truncate(kept);
                 (l, r)
             }
             Decision::Spatial(p, pos) => self.spatial_partition(refs, &p, pos),

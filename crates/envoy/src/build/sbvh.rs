@@ -933,6 +933,39 @@ mod tests {
     /// at the next): every piece's box holds the exact part of the triangle in its slab
     /// (computed in f64) and lies within the triangle's box.
     #[test]
+    fn slab_spans_match_a_search_over_the_planes() {
+        // The arithmetic guess plus correction must give exactly the counts of planes at or
+        // below `lo` and strictly below `hi`, for points on planes, outside the range, and on
+        // flat and tiny axes.
+        let mut rng = Pcg32::new(11);
+        for case in 0..4000 {
+            let lo_end = rng.next_f32() * 100.0 - 50.0;
+            let width = match case % 4 {
+                0 => 0.0,
+                1 => f32::EPSILON * lo_end.abs().max(1.0),
+                _ => rng.next_f32() * 20.0,
+            };
+            let b = Aabb::new(Vec3::splat(lo_end), Vec3::splat(lo_end + width));
+            let planes = slab_planes(&b)[0];
+            let scale = SPATIAL_BINS as f32 / (planes[SPATIAL_BINS] - planes[0]);
+            let pick = |rng: &mut Pcg32| match rng.next_u32() % 3 {
+                0 => planes[(rng.next_u32() as usize) % (SPATIAL_BINS + 1)],
+                1 => lo_end + (rng.next_f32() * 1.4 - 0.2) * width,
+                _ => lo_end + (rng.next_f32() * 2.0 - 1.0) * 100.0,
+            };
+            let (x, y) = (pick(&mut rng), pick(&mut rng));
+            let (lo, hi) = (x.min(y), x.max(y));
+            let first = planes[1..SPATIAL_BINS].partition_point(|&p| p <= lo);
+            let last = planes[1..SPATIAL_BINS].partition_point(|&p| p < hi);
+            assert_eq!(
+                slab_span(&planes, scale, lo, hi),
+                (first, last.max(first)),
+                "{planes:?} {lo} {hi}"
+            );
+        }
+    }
+
+    #[test]
     fn clipped_boxes_hold_their_part_and_lie_within_the_triangle() {
         let mut rng = Pcg32::new(5);
         for case in 0..20_000 {

@@ -498,19 +498,25 @@ fn slab_span(planes: &[f32; SPATIAL_BINS + 1], scale: f32, lo: f32, hi: f32) -> 
     (first, last.max(first))
 }
 
-/// Clips reference `r` (of primitive `shape`) into each slab between `planes` on axis `A`
+/// Clips reference `r` (of primitive `r.id`) into each slab between `planes` on axis `A`
 /// that it spans, adding the parts to `s` (the chopped binning of [`Builder::spatial_bins`]).
+/// The primitive's shape is fetched into `shape` the first time a clip needs it: a reference
+/// within one slab needs none, and at the top of a large mesh's tree that is most of them,
+/// whose vertices would each have been a cache miss (the references are in no order of the
+/// mesh's memory).
 #[inline(always)]
 fn chop<S: Splitter, const A: usize>(
     s: &mut Slabs<SPATIAL_BINS>,
-    shape: &S::Shape,
-    r: &SimdBox,
+    splitter: &S,
+    shape: &mut Option<S::Shape>,
+    (r, id): (&SimdBox, u32),
     planes: &[f32; SPATIAL_BINS + 1],
     scale: f32,
 ) {
     let (first, last) = slab_span(planes, scale, r.min_at(A), r.max_at(A));
     let mut rest = *r;
     for k in first..last {
+        let shape = shape.get_or_insert_with(|| splitter.shape(id));
         let (lo, hi) = S::clip::<A>(shape, &rest, planes[k + 1]);
         s.bounds[A][k] = s.bounds[A][k].union(lo);
         rest = hi;
@@ -700,16 +706,16 @@ impl<S: Splitter> Builder<'_, S> {
         let fill = |chunk: &[Ref]| {
             let mut s = Slabs::<SPATIAL_BINS>::new();
             for r in chunk {
-                let shape = self.splitter.shape(r.id);
-                let b = SimdBox::from_aabb(&r.bounds);
+                let (b, sp) = (SimdBox::from_aabb(&r.bounds), self.splitter);
+                let mut shape = None;
                 if axes & 1 != 0 {
-                    chop::<S, 0>(&mut s, &shape, &b, &planes[0], scales[0]);
+                    chop::<S, 0>(&mut s, sp, &mut shape, (&b, r.id), &planes[0], scales[0]);
                 }
                 if axes & 2 != 0 {
-                    chop::<S, 1>(&mut s, &shape, &b, &planes[1], scales[1]);
+                    chop::<S, 1>(&mut s, sp, &mut shape, (&b, r.id), &planes[1], scales[1]);
                 }
                 if axes & 4 != 0 {
-                    chop::<S, 2>(&mut s, &shape, &b, &planes[2], scales[2]);
+                    chop::<S, 2>(&mut s, sp, &mut shape, (&b, r.id), &planes[2], scales[2]);
                 }
             }
             s

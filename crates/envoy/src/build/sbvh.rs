@@ -207,16 +207,27 @@ fn half_spaces<const A: usize>(bounds: &SimdBox, pos: f32) -> (SimdBox, SimdBox)
     (bounds.with_max::<A>(pos), bounds.with_min::<A>(pos))
 }
 
+/// [`Splitter::clip`] for a run-time axis (0, 1 or 2).
+#[inline(always)]
+fn clip_on_axis<S: Splitter>(
+    shape: &S::Shape,
+    bounds: &SimdBox,
+    axis: usize,
+    pos: f32,
+) -> (SimdBox, SimdBox) {
+    match axis {
+        0 => S::clip::<0>(shape, bounds, pos),
+        1 => S::clip::<1>(shape, bounds, pos),
+        _ => S::clip::<2>(shape, bounds, pos),
+    }
+}
+
 /// The boxes of the parts of triangle `tri` within `bounds` on either side of the plane
-/// `axis = pos` (see the module docs on rounding): [`Splitter::clip`] for a run-time axis.
+/// `axis = pos` (see the module docs on rounding), as plain boxes.
 #[cfg(test)]
 fn clip_triangle(tri: &[Vec3; 3], bounds: &Aabb, axis: usize, pos: f32) -> (Aabb, Aabb) {
     let (tri, bounds) = (tri.map(point), SimdBox::from_aabb(bounds));
-    let (lo, hi) = match axis {
-        0 => clip_triangle_on::<0>(&tri, &bounds, pos),
-        1 => clip_triangle_on::<1>(&tri, &bounds, pos),
-        _ => clip_triangle_on::<2>(&tri, &bounds, pos),
-    };
+    let (lo, hi) = clip_on_axis::<Triangles>(&tri, &bounds, axis, pos);
     (lo.to_aabb_or_empty(), hi.to_aabb_or_empty())
 }
 
@@ -633,20 +644,14 @@ impl<S: Splitter> Builder<'_, S> {
             p.left.intersection(p.right).or_empty().half_area()
         });
         let extra = extra.min(u32::MAX as usize) as u32;
-        let tried = n >= self.options.sbvh.min_refs;
-        let tried = tried && overlap >= self.options.sbvh.node_overlap * area;
-        if tried && extra > 0 && area > 0.0 && overlap > self.min_overlap {
+        let tried = n >= self.options.sbvh.min_refs
+            && overlap >= self.options.sbvh.node_overlap * area
+            && overlap > self.min_overlap;
+        if tried && extra > 0 && area > 0.0 {
             let planes = slab_planes(bounds);
             // Only on the node's longest axis and the best object split's: see the module
             // documentation (the other axis practically never had the best spatial split).
-            let e = bounds.extent();
-            let longest = if e.x >= e.y && e.x >= e.z {
-                0
-            } else if e.y >= e.z {
-                1
-            } else {
-                2
-            };
+            let longest = bounds.largest_axis().index();
             let axes = (1 << longest) | object.map_or(0, |p| 1 << p.axis);
             if let Some(p) =
                 self.spatial_bins(refs, &planes, axes)
@@ -817,12 +822,7 @@ impl<S: Splitter> Builder<'_, S> {
             if only_right < split_cost {
                 return (Aabb::EMPTY, r.bounds);
             }
-            let shape = self.splitter.shape(r.id);
-            let (lo, hi) = match axis {
-                0 => S::clip::<0>(&shape, &b, pos),
-                1 => S::clip::<1>(&shape, &b, pos),
-                _ => S::clip::<2>(&shape, &b, pos),
-            };
+            let (lo, hi) = clip_on_axis::<S>(&self.splitter.shape(r.id), &b, axis, pos);
             match (lo.is_valid(), hi.is_valid()) {
                 (true, true) => (lo.to_aabb(), hi.to_aabb()),
                 // Clipping found nothing of the triangle on one side: keep it whole on the other.

@@ -73,6 +73,17 @@
 //! | 1024 | 126 | 57.56 | 20.05 | 4.38 | 128 | 31.23 | 16.61 |
 //!
 //! The trace rates stay within the run-to-run noise throughout; the SAH cost rises slowly.
+//!
+//! **`α`.** The paper recommends `α = 10⁻⁵`. On a finely tessellated mesh that lets spatial
+//! splits be tried at nearly every node above `min_refs`: on the 3.5M-triangle dragon, 15039
+//! nodes chopped 44.7M references (each triangle chopped at 13 levels), and only 1343 of them
+//! chose a spatial split. Its nodes of a few hundred triangles have a few 10⁻⁵ of the root's
+//! area, while those of sponza or the bunny, with 20–50× fewer triangles, have far more.
+//! `α = 10⁻⁴` (whole build, one thread, three alternating builds each, medians): the 3.5M
+//! dragon 15039 → 4051 nodes tried, 44.7M → 39.3M references chopped, 5155 → 4549 ms, SAH
+//! 53.674 → 53.708; sponza (56.438), the bunny (31.273) and the sphere (47.274) the same SAH
+//! cost to three decimals, the 871K dragon 47.923 → 47.927. (`3·10⁻⁴`: the 3.5M dragon 4669
+//! ms at SAH 53.768.)
 //! The default, 256, keeps it within 1% of trying everywhere at under half the build time.
 //!
 //! A second test comes from Embree's spatial-split builder ([`SbvhOptions::node_overlap`]):
@@ -138,12 +149,12 @@ pub struct SbvhOptions {
 }
 
 impl Default for SbvhOptions {
-    /// `α = 10⁻⁵` (the paper's recommendation), at most 1.3 references per triangle, and
-    /// spatial splits tried at nodes of 256 references or more whose object split's children
-    /// overlap by a tenth of the node's area.
+    /// `α = 10⁻⁴` (the paper recommends 10⁻⁵; see the module documentation), at most 1.3
+    /// references per triangle, and spatial splits tried at nodes of 256 references or more
+    /// whose object split's children overlap by a tenth of the node's area.
     fn default() -> Self {
         Self {
-            alpha: 1e-5,
+            alpha: 1e-4,
             max_duplication: 1.3,
             min_refs: 256,
             node_overlap: 0.1,

@@ -72,6 +72,32 @@ const PARALLEL_BINNING: usize = 1 << 15;
 /// Nodes with at least this many primitives build their children as separate tasks.
 const PARALLEL_SUBTREES: usize = 1 << 12;
 
+/// Inputs with at least this many primitives are sorted along the Morton curve first when
+/// their order is incoherent (see [`curve_order_pays`]).
+const CURVE_ORDER_FROM: usize = 1 << 14;
+/// [`super::morton::order_incoherence`] above which the input is sorted along the curve.
+const CURVE_ORDER_ABOVE: f32 = 0.02;
+
+/// Whether sorting `ids` along the Morton curve before the build (see
+/// [`super::lbvh::sort_along_curve`]) makes the build faster: true for large inputs whose
+/// consecutive primitives lie far apart.
+///
+/// The tree does not depend on the input order (the bins are sums and unions), but the build's
+/// speed does: a node's primitives are partitioned by a branch per primitive, and in an input
+/// whose neighbours in memory are far apart in space those branches are close to random. In
+/// curve order, long runs of primitives go the same way. Tree alone, one thread, 2-core EPYC,
+/// medians of 9 alternating builds, file order → sorted (the sort included): the armadillo
+/// (incoherence 0.30) 40.9 → 32.4 ms, the bunny (0.14) 28.1 → 24.1 ms, the 202K dragon (0.11)
+/// 89.1 → 76.1 ms, the 871K dragon (0.043) 368 → 337 ms, the 3.5M dragon (0.041, 7 builds)
+/// 1497 → 1269 ms; the same triangles shuffled, the 1M sphere 496 → 381 ms. Inputs already
+/// walked in small steps lose the sort's time and gain nothing (sorted, they were slower:
+/// sponza, 0.004, 18.8 → 21.0 ms; the sphere's rows of triangles, 0.002, 311 → 356 ms), so they
+/// are left as they are.
+pub(crate) fn curve_order_pays(boxes: &[Aabb], ids: &[u32]) -> bool {
+    ids.len() >= CURVE_ORDER_FROM
+        && super::morton::order_incoherence(boxes, ids) > CURVE_ORDER_ABOVE
+}
+
 /// Buffers the binned builder keeps between builds (see [`super::BuildScratch`]).
 #[derive(Default)]
 pub(crate) struct BinnedScratch {
@@ -991,6 +1017,42 @@ mod tests {
         let bvh = build_bvh2(&boxes, &opts);
         bvh.validate(Some(&boxes)).unwrap();
         assert!(bvh.depth() <= 5);
+    }
+
+    #[test]
+    fn inputs_in_curve_order_or_not_give_trees_of_the_same_cost() {
+        use super::{CURVE_ORDER_FROM, curve_order_pays};
+        let shuffled = random_boxes(CURVE_ORDER_FROM * 3, 11);
+        let all: Vec<u32> = (0..shuffled.len() as u32).collect();
+        assert!(
+            curve_order_pays(&shuffled, &all),
+            "random order is sorted first"
+        );
+        // The same boxes in coherent order (by x, then y), which is not sorted.
+        let mut ordered = shuffled.clone();
+        ordered.sort_by(|a, b| (a.min.x, a.min.y).partial_cmp(&(b.min.x, b.min.y)).unwrap());
+        let opts = BuildOptions::with_builder(Builder::Binned);
+        let (a, b) = (build_bvh2(&shuffled, &opts), build_bvh2(&ordered, &opts));
+        a.validate(Some(&shuffled)).unwrap();
+        b.validate(Some(&ordered)).unwrap();
+        let (ca, cb) = (a.stats().sah_cost, b.stats().sah_cost);
+        assert!(
+            (ca - cb).abs() <= 1e-3 * cb,
+            "SAH {ca} (sorted first) vs {cb}"
+        );
+        // Invalid boxes are left out before the sort (the list of ids is then not all of them).
+        let mut holes = shuffled.clone();
+        for i in (0..holes.len()).step_by(97) {
+            holes[i] = Aabb::EMPTY;
+        }
+        holes[5].min.x = f32::NAN;
+        let c = build_bvh2(&holes, &opts);
+        c.validate(Some(&holes)).unwrap();
+        let kept = holes
+            .iter()
+            .filter(|b| b.is_valid() && b.is_finite())
+            .count();
+        assert_eq!(c.prim_indices.len(), kept);
     }
 
     #[test]

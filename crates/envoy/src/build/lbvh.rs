@@ -482,6 +482,30 @@ pub(crate) fn sorted_keys<K: LbvhKey>(boxes: &[Aabb], ids: &[u32], keys: &mut Ve
     radix_sort_keys(keys, &mut tmp, 32, 32 + K::BITS.total_bits());
 }
 
+/// Reorders `ids` (valid boxes) along the Morton curve (30-bit codes; equal codes in id
+/// order), with the LBVH's key buffers: the LBVH's first two phases, for a top-down builder
+/// whose passes run faster over primitives in curve order (see [`super::binned`]).
+/// `all_centre_sums` bounds `min + max` of every box when `ids` is all of `boxes` in order.
+pub(crate) fn sort_along_curve(
+    boxes: &[Aabb],
+    ids: &mut Vec<u32>,
+    all_centre_sums: Option<Aabb>,
+    scratch: &mut LbvhScratch,
+) {
+    let (list, centre_sums) = match all_centre_sums {
+        Some(sums) => (None, sums),
+        None => (Some(&ids[..]), super::morton::centre_sum_bounds(boxes, ids)),
+    };
+    let keys = &mut scratch.keys30;
+    morton_keys::<u64>(boxes, list, &centre_sums, keys);
+    reserve_fresh(&mut scratch.keys30_tmp, keys.len());
+    radix_sort_keys(keys, &mut scratch.keys30_tmp, 32, 32 + 30);
+    keys.par_iter()
+        .with_min_len(1 << 12)
+        .map(|k| k.id())
+        .collect_into_vec(ids);
+}
+
 /// The keys of the primitives (`ids`, or all of `boxes`), in id order, into `keys`.
 pub(crate) fn morton_keys<K: LbvhKey>(
     boxes: &[Aabb],

@@ -451,6 +451,10 @@ fn build_tree(
         out.prim_indices.clear();
         return 0;
     }
+    if options.builder == Builder::Binned && binned::curve_order_pays(boxes, &scratch.ids) {
+        // `all_valid` is only known when every box is valid, so `ids` is then all of them.
+        lbvh::sort_along_curve(boxes, &mut scratch.ids, all_valid, &mut scratch.lbvh);
+    }
     match options.builder {
         Builder::Sah => *out = sah::build(&scratch.ids, boxes, &options),
         Builder::Sbvh => {

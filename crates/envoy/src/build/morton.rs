@@ -132,6 +132,38 @@ pub fn centre_sum_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
         .reduce(|| Aabb::EMPTY, Aabb::union_finite)
 }
 
+/// How far apart, on average, the centres of consecutive primitives in `ids` are, as a
+/// fraction of the diagonal of `ids`' bounds: 0 for a list that walks the scene in small
+/// steps, about 1/3 for one in random order. Measured on at most [`ORDER_SAMPLES`] evenly
+/// spread consecutive pairs, so it costs microseconds (and is deterministic).
+///
+/// Shared meshes, in file order: the procedural sphere 0.002, sponza 0.004, the 3.5M-triangle
+/// dragon 0.041, the 871K one 0.043, the bunny 0.14, the armadillo 0.30.
+pub fn order_incoherence(boxes: &[Aabb], ids: &[u32]) -> f32 {
+    let n = ids.len();
+    if n < 2 {
+        return 0.0;
+    }
+    let step = (n / ORDER_SAMPLES).max(1);
+    let centre = |i: usize| boxes[ids[i] as usize].center();
+    let (mut sum, mut pairs, mut bounds) = (0.0f32, 0u32, Aabb::EMPTY);
+    for i in (0..n - 1).step_by(step) {
+        let (a, b) = (centre(i), centre(i + 1));
+        sum += (b - a).length();
+        pairs += 1;
+        bounds = bounds.grow_point(a).grow_point(b);
+    }
+    let diagonal = bounds.extent().length();
+    if diagonal > 0.0 && diagonal.is_finite() {
+        sum / pairs as f32 / diagonal
+    } else {
+        0.0
+    }
+}
+
+/// Consecutive pairs that [`order_incoherence`] looks at.
+pub const ORDER_SAMPLES: usize = 4096;
+
 /// The Morton code of each primitive in `ids` (box centres quantised over `bounds`), computed
 /// in parallel into `codes` (whose memory is reused).
 pub fn morton_codes(
@@ -165,6 +197,29 @@ mod tests {
         assert_eq!(spread_bits_10(0x3ff), 0x0924_9249);
         assert_eq!(spread_bits_21(0b11), 0b1001);
         assert_eq!(spread_bits_21(0x1f_ffff), 0x1249_2492_4924_9249);
+    }
+
+    #[test]
+    fn incoherence_measures_the_steps_between_neighbours() {
+        let line: Vec<Aabb> = (0..10_000)
+            .map(|i| Aabb::from_point(Vec3::new(i as f32, 0.0, 0.0)))
+            .collect();
+        let ids: Vec<u32> = (0..line.len() as u32).collect();
+        // Sampled pairs are one unit apart on a sampled span of about 10^4.
+        let walk = order_incoherence(&line, &ids);
+        assert!(walk > 0.0 && walk < 1e-3, "{walk}");
+        // Random order: the mean distance of two uniform points on a segment is a third of it.
+        let mut rng = crate::rays::Pcg32::new(5);
+        let mut shuffled = ids.clone();
+        for i in (1..shuffled.len()).rev() {
+            shuffled.swap(i, rng.next_u32() as usize % (i + 1));
+        }
+        let random = order_incoherence(&line, &shuffled);
+        assert!((0.25..0.42).contains(&random), "{random}");
+        // Fewer than two primitives, or all in one point: nothing to measure.
+        assert_eq!(order_incoherence(&line, &ids[..1]), 0.0);
+        let point = vec![Aabb::from_point(Vec3::ONE); 100];
+        assert_eq!(order_incoherence(&point, &ids[..100]), 0.0);
     }
 
     #[test]

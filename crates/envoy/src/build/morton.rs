@@ -133,9 +133,11 @@ pub fn centre_sum_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
 }
 
 /// How far apart, on average, the centres of consecutive primitives in `ids` are, as a
-/// fraction of the diagonal of `ids`' bounds: 0 for a list that walks the scene in small
-/// steps, about 1/3 for one in random order. Measured on at most [`ORDER_SAMPLES`] evenly
-/// spread consecutive pairs, so it costs microseconds (and is deterministic).
+/// fraction of the diagonal of those centres' bounds: 0 for a list that walks the scene in
+/// small steps, about 1/3 for one in random order. Measured on at most [`ORDER_SAMPLES`]
+/// evenly spread consecutive pairs (the bounds too are those of the sampled centres), so it
+/// costs microseconds and is deterministic. 0 for fewer than two primitives, for centres that
+/// all coincide, and where the distances overflow `f32`.
 ///
 /// Shared meshes, in file order: the procedural sphere 0.002, sponza 0.004, the 3.5M-triangle
 /// dragon 0.041, the 871K one 0.043, the bunny 0.14, the armadillo 0.30.
@@ -154,8 +156,9 @@ pub fn order_incoherence(boxes: &[Aabb], ids: &[u32]) -> f32 {
         bounds = bounds.grow_point(a).grow_point(b);
     }
     let diagonal = bounds.extent().length();
-    if diagonal > 0.0 && diagonal.is_finite() {
-        sum / pairs as f32 / diagonal
+    let incoherence = sum / pairs as f32 / diagonal;
+    if diagonal > 0.0 && incoherence.is_finite() {
+        incoherence
     } else {
         0.0
     }
@@ -220,6 +223,12 @@ mod tests {
         assert_eq!(order_incoherence(&line, &ids[..1]), 0.0);
         let point = vec![Aabb::from_point(Vec3::ONE); 100];
         assert_eq!(order_incoherence(&point, &ids[..100]), 0.0);
+        // Centres so far apart that their distance overflows.
+        let far = [
+            Aabb::from_point(Vec3::splat(-3e38)),
+            Aabb::from_point(Vec3::splat(3e38)),
+        ];
+        assert_eq!(order_incoherence(&far, &ids[..2]), 0.0);
     }
 
     #[test]

@@ -73,6 +73,15 @@
 //! | 1024 | 126 | 57.56 | 20.05 | 4.38 | 128 | 31.23 | 16.61 |
 //!
 //! The trace rates stay within the run-to-run noise throughout; the SAH cost rises slowly.
+//! The default, 256, keeps it within 1% of trying everywhere at under half the build time.
+//!
+//! A second test comes from Embree's spatial-split builder ([`SbvhOptions::node_overlap`]):
+//! the object split's children must also overlap by at least a tenth of the *node's* area.
+//! Measured with the changes below in place (`envoy-bench --rays primary,incoherent --count
+//! 500000 --threads 1`, two runs each): sponza 86.5 / 86.9 → 84.3 / 81.7 ms at SAH 56.68 →
+//! 56.44, the bunny 90.0 / 88.7 → 75.4 / 74.0 ms at 31.25 → 31.27, trace rates within the
+//! runs' noise (sponza primary 19.93 / 20.12 → 20.07 / 20.30 Mrays/s). A fifth instead of a
+//! tenth was faster still (72 and 54–59 ms) at SAH 56.83 and 31.31.
 //!
 //! **`α`.** The paper recommends `α = 10⁻⁵`. On a finely tessellated mesh that lets spatial
 //! splits be tried at nearly every node above `min_refs`: on the 3.5M-triangle dragon, 15039
@@ -84,15 +93,6 @@
 //! 53.674 → 53.708; sponza (56.438), the bunny (31.273) and the sphere (47.274) the same SAH
 //! cost to three decimals, the 871K dragon 47.923 → 47.927. (`3·10⁻⁴`: the 3.5M dragon 4669
 //! ms at SAH 53.768.)
-//! The default, 256, keeps it within 1% of trying everywhere at under half the build time.
-//!
-//! A second test comes from Embree's spatial-split builder ([`SbvhOptions::node_overlap`]):
-//! the object split's children must also overlap by at least a tenth of the *node's* area.
-//! Measured with the changes below in place (`envoy-bench --rays primary,incoherent --count
-//! 500000 --threads 1`, two runs each): sponza 86.5 / 86.9 → 84.3 / 81.7 ms at SAH 56.68 →
-//! 56.44, the bunny 90.0 / 88.7 → 75.4 / 74.0 ms at 31.25 → 31.27, trace rates within the
-//! runs' noise (sponza primary 19.93 / 20.12 → 20.07 / 20.30 Mrays/s). A fifth instead of a
-//! tenth was faster still (72 and 54–59 ms) at SAH 56.83 and 31.31.
 //!
 //! **Which axes are chopped.** Only two: the node's longest axis and the axis of its best
 //! object split (one when they agree). Measured against chopping all three (`envoy-bench

@@ -476,10 +476,7 @@ fn build_with<K: LbvhKey>(
 /// ([`crate::cluster::by_morton`]).
 pub(crate) fn sorted_keys<K: LbvhKey>(boxes: &[Aabb], ids: &[u32], keys: &mut Vec<K>) {
     let centre_sums = super::morton::centre_sum_bounds(boxes, ids);
-    morton_keys(boxes, Some(ids), &centre_sums, keys);
-    let mut tmp = Vec::new();
-    reserve_fresh(&mut tmp, keys.len());
-    radix_sort_keys(keys, &mut tmp, 32, 32 + K::BITS.total_bits());
+    sort_keys(boxes, Some(ids), &centre_sums, keys, &mut Vec::new());
 }
 
 /// Reorders `ids` (valid boxes) along the Morton curve (30-bit codes; equal codes in id
@@ -497,9 +494,27 @@ pub(crate) fn sort_along_curve(
         None => (Some(&ids[..]), super::morton::centre_sum_bounds(boxes, ids)),
     };
     let keys = &mut scratch.keys30;
-    morton_keys::<u64>(boxes, list, &centre_sums, keys);
-    reserve_fresh(&mut scratch.keys30_tmp, keys.len());
-    radix_sort_keys(keys, &mut scratch.keys30_tmp, 32, 32 + 30);
+    sort_keys::<u64>(boxes, list, &centre_sums, keys, &mut scratch.keys30_tmp);
+    ids_in_key_order(keys, ids);
+}
+
+/// The keys of the primitives (`ids`, or all of `boxes`), `centre_sums` bounding `min + max`
+/// of their boxes, sorted along the Morton curve (equal codes by id) into `keys`, with `tmp` as
+/// the sort's second buffer.
+pub(crate) fn sort_keys<K: LbvhKey>(
+    boxes: &[Aabb],
+    ids: Option<&[u32]>,
+    centre_sums: &Aabb,
+    keys: &mut Vec<K>,
+    tmp: &mut Vec<K>,
+) {
+    morton_keys(boxes, ids, centre_sums, keys);
+    reserve_fresh(tmp, keys.len());
+    radix_sort_keys(keys, tmp, 32, 32 + K::BITS.total_bits());
+}
+
+/// The primitive ids of `keys`, in the keys' order, into `ids` (whose memory is reused).
+pub(crate) fn ids_in_key_order<K: LbvhKey>(keys: &[K], ids: &mut Vec<u32>) {
     keys.par_iter()
         .with_min_len(1 << 12)
         .map(|k| k.id())

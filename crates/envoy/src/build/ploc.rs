@@ -23,8 +23,7 @@
 //! [`super::MAX_TREE_DEPTH`] the caller falls back to the binned builder.
 
 use super::BuildOptions;
-use super::lbvh::{LbvhKey, morton_keys};
-use super::radix_sort::radix_sort_keys;
+use super::lbvh::{LbvhKey, ids_in_key_order, sort_keys};
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::Aabb;
 use rayon::prelude::*;
@@ -68,13 +67,10 @@ pub(crate) fn build_into(
 /// The primitives in Morton order.
 fn sorted_ids<K: LbvhKey>(boxes: &[Aabb], ids: Option<&[u32]>, centre_sums: &Aabb) -> Vec<u32> {
     let mut keys: Vec<K> = Vec::new();
-    morton_keys(boxes, ids, centre_sums, &mut keys);
-    let mut tmp = Vec::new();
-    radix_sort_keys(&mut keys, &mut tmp, 32, 32 + K::BITS.total_bits());
-    keys.par_iter()
-        .with_min_len(1 << 12)
-        .map(|k| k.id())
-        .collect()
+    sort_keys(boxes, ids, centre_sums, &mut keys, &mut Vec::new());
+    let mut sorted = Vec::new();
+    ids_in_key_order(&keys, &mut sorted);
+    sorted
 }
 
 /// Clusters the primitives `sorted` (in curve order) into a tree with one primitive per leaf,

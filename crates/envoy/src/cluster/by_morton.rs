@@ -15,9 +15,8 @@
 
 use super::Partitioning;
 use crate::build::MortonBits;
-use crate::build::lbvh::{LbvhKey, sorted_keys};
+use crate::build::lbvh::{LbvhKey, ids_in_key_order, sorted_keys};
 use envoy_math::Aabb;
-use rayon::prelude::*;
 
 /// `ids` (triangles with valid boxes) sorted along the Morton curve of their box centres;
 /// ties keep the order of `ids`.
@@ -43,10 +42,7 @@ fn partition_with<K: LbvhKey>(boxes: &[Aabb], ids: &[u32], k: usize) -> Partitio
     let mut offsets = vec![0];
     radix_cuts(&keys, k.max(1), &mut offsets);
     let mut order = Vec::new();
-    keys.par_iter()
-        .with_min_len(1 << 12)
-        .map(|key| key.id())
-        .collect_into_vec(&mut order);
+    ids_in_key_order(&keys, &mut order);
     Partitioning { order, offsets }
 }
 

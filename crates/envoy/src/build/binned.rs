@@ -1028,17 +1028,28 @@ mod tests {
             curve_order_pays(&shuffled, &all),
             "random order is sorted first"
         );
-        // The same boxes in coherent order (by x, then y), which is not sorted.
-        let mut ordered = shuffled.clone();
-        ordered.sort_by(|a, b| (a.min.x, a.min.y).partial_cmp(&(b.min.x, b.min.y)).unwrap());
+        // The same boxes built without the sort (straight into the builder, in their order).
         let opts = BuildOptions::with_builder(Builder::Binned);
-        let (a, b) = (build_bvh2(&shuffled, &opts), build_bvh2(&ordered, &opts));
+        let a = build_bvh2(&shuffled, &opts);
+        let mut b = crate::bvh::Bvh2::empty();
+        let mut ids = all.clone();
+        super::build_into(
+            &shuffled,
+            &opts.clamped(),
+            &mut ids,
+            &mut Default::default(),
+            &mut b,
+        );
         a.validate(Some(&shuffled)).unwrap();
-        b.validate(Some(&ordered)).unwrap();
+        b.validate(Some(&shuffled)).unwrap();
+        assert_ne!(
+            a.prim_indices, b.prim_indices,
+            "the sort reordered the leaves"
+        );
         let (ca, cb) = (a.stats().sah_cost, b.stats().sah_cost);
         assert!(
             (ca - cb).abs() <= 1e-3 * cb,
-            "SAH {ca} (sorted first) vs {cb}"
+            "SAH {ca} (sorted first) vs {cb} (input order)"
         );
         // Invalid boxes are left out before the sort (the list of ids is then not all of them).
         let mut holes = shuffled.clone();

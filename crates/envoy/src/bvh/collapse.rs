@@ -37,13 +37,18 @@
 //! counts picks the loop): the same table, 22% fewer DP instructions for 9% more mispredicted
 //! branches (callgrind with branch simulation, LBVH of a 160K-triangle sphere).
 //!
-//! The emission stays serial. On the 2-core EPYC (LBVH of the 1M sphere, warm) it takes about
-//! as long as the DP (28–31 ms each on one thread; the DP halves on two, the emission does
-//! not); most of its samples (`perf`) sit on loads of binary nodes. Emitting in parallel
-//! in place, each wide subtree into a region the DP had sized (wide nodes and packs per slot
-//! count carried up with the costs), gave the same trees bit for bit and halved the emission
-//! on two threads (16 ms), but the larger per-node state slowed the DP from about 30 to 42 ms,
-//! so the collapse was slower on one thread (54 → 73 ms) and no faster on two.
+//! The emission walks the chosen tree once more. On the 2-core EPYC (LBVH of the 1M sphere,
+//! warm) it took about as long as the DP (28–31 ms each on one thread; the DP halves on two
+//! threads, a serial emission does not); most of its samples (`perf`) sit on loads of binary
+//! nodes. Emitting in parallel in place, each wide subtree into a region the DP had sized (wide
+//! nodes and packs per slot count carried up with the costs), gave the same trees bit for bit
+//! and halved the emission on two threads (16 ms), but the larger per-node state slowed the DP
+//! from about 30 to 42 ms, so the collapse was slower on one thread (54 → 73 ms) and no faster
+//! on two. So on several threads the subtrees are emitted apart instead, into vectors of their
+//! own, and copied into place afterwards (see `emit_in_parts`): the same layout, bit for bit,
+//! at the cost of one more copy of the wide tree, which only pays on more than one thread.
+//! Measured (1M sphere, LBVH tree, fresh `collapse` into BVH8, two threads, three runs of 21
+//! alternating builds, medians): 50.0 / 59.9 / 61.0 → 43.8 / 50.4 / 50.2 ms.
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
@@ -137,9 +142,11 @@ pub fn collapse_into<const W: usize>(
     if bvh.is_empty() {
         return Ok(());
     }
+    use rayon::prelude::*;
     let leaf_prims = bvh
         .nodes
-        .iter()
+        .par_iter()
+        .with_min_len(1 << 14)
         .filter(|n| n.is_leaf())
         .map(|n| n.count as usize)
         .sum::<usize>();
@@ -154,32 +161,242 @@ pub fn collapse_into<const W: usize>(
     out.pack_prims
         .reserve(leaf_prims + (p - 1) * bvh.nodes.len().div_ceil(2));
     let table = solve::<W>(bvh, options);
-    let mut emit = Emitter {
-        bvh,
-        table: &table,
-        p,
-        unique: options.unique_prims,
-        out,
-        prims: Vec::new(),
-        walk: Vec::new(),
-    };
     let root = &bvh.nodes[0];
     if splits(&table[0])[0] == 0 {
         // The whole tree is one leaf: a root node with one slot.
+        let mut emit = Emitter::new(bvh, &table, options, out, u32::MAX);
         emit.out.nodes.push(WideNode::EMPTY);
         let leaf = emit.leaf(0);
         emit.out.nodes[0].set_child(0, &root.bounds, leaf);
+    } else if bvh.nodes.len() < SERIAL_BELOW || rayon::current_num_threads() == 1 {
+        Emitter::new(bvh, &table, options, out, u32::MAX).internal(0, 0);
     } else {
-        emit.internal(0);
+        emit_in_parts(bvh, &table, options, out);
     }
     Ok(())
+}
+
+/// Wide nodes this many levels below the root start subtrees that are emitted as parallel
+/// tasks: up to `W²` of them (64 for BVH8), enough to keep a few cores busy.
+const PART_DEPTH: u32 = 2;
+
+/// Emits a large tree in parts, in parallel, into the same layout as the serial emission:
+/// the top [`PART_DEPTH`] levels of wide nodes first, into a small tree of their own; then
+/// every subtree below them as a task of its own, into vectors of its own; last, the pieces
+/// are copied into `out` in parallel, each where the serial depth-first pre-order puts it,
+/// their child references moved to match.
+///
+/// The emission walks the binary tree once more, a chain of dependent loads per wide node;
+/// serially it took about as long as the parallel DP on two threads. The copy costs more
+/// than it saves on one thread, which therefore emits serially; the layout is the same
+/// either way.
+fn emit_in_parts<const W: usize>(
+    bvh: &Bvh2,
+    table: &[Splits],
+    options: &CollapseOptions,
+    out: &mut WideBvh<W>,
+) {
+    use rayon::prelude::*;
+    let p = out.pack_width;
+    let fresh = || WideBvh::<W> {
+        nodes: Vec::new(),
+        pack_width: p,
+        pack_prims: Vec::new(),
+        bounds: Aabb::EMPTY,
+    };
+    let mut top = fresh();
+    let holes = {
+        let mut emit = Emitter::new(bvh, table, options, &mut top, PART_DEPTH);
+        emit.internal(0, 0);
+        emit.holes
+    };
+    // Room for twice a part's share, so that a part rarely grows by copying (unused room is
+    // address space, not memory).
+    let share = |total: usize| 2 * total / holes.len().max(1) + 64;
+    let parts: Vec<WideBvh<W>> = holes
+        .par_iter()
+        .map(|h| {
+            let mut part = fresh();
+            part.nodes = crate::memory::huge_vec(share(bvh.nodes.len() / 2));
+            part.pack_prims =
+                crate::memory::huge_vec(share(bvh.prim_indices.len() + bvh.nodes.len()));
+            Emitter::new(bvh, table, options, &mut part, u32::MAX).internal(h.binary, 0);
+            part
+        })
+        .collect();
+    // A hole's slot names its part as a node index past the top's own nodes.
+    let top_nodes = top.nodes.len();
+    for (k, h) in holes.iter().enumerate() {
+        top.nodes[h.parent as usize].children[h.slot as usize] =
+            ChildRef::node((top_nodes + k) as u32);
+    }
+    let layout = PartsLayout::new(&top, &parts, p);
+    let chunk = 1 << 10;
+    crate::memory::par_fill(
+        &mut out.nodes,
+        layout.nodes,
+        chunk,
+        || 0,
+        |i, seg| {
+            let (piece, j) = locate(&layout.node_pieces, i, seg);
+            let mut node = match piece {
+                Piece::Top(t) => top.nodes[t as usize],
+                Piece::Part(k) => parts[k as usize].nodes[j],
+            };
+            for c in &mut node.children {
+                if *c == ChildRef::EMPTY {
+                    continue;
+                }
+                *c = match piece {
+                    Piece::Top(_) if c.is_leaf() => {
+                        let (first, count) = c.packs();
+                        ChildRef::leaf(layout.top_pack_at[first], count as u32)
+                    }
+                    Piece::Top(_) if c.index() < top_nodes => {
+                        ChildRef::node(layout.top_node_at[c.index()])
+                    }
+                    Piece::Top(_) => ChildRef::node(layout.part_node_at[c.index() - top_nodes]),
+                    Piece::Part(k) if c.is_leaf() => {
+                        let (first, count) = c.packs();
+                        ChildRef::leaf(first as u32 + layout.part_pack_at[k as usize], count as u32)
+                    }
+                    Piece::Part(k) => {
+                        ChildRef::node(c.index() as u32 + layout.part_node_at[k as usize])
+                    }
+                };
+            }
+            node
+        },
+        |a, _| a,
+    );
+    crate::memory::par_fill(
+        &mut out.pack_prims,
+        layout.packs * p,
+        chunk * 16,
+        || 0,
+        |i, seg| {
+            let (piece, j) = locate(&layout.pack_pieces, i / p, seg);
+            match piece {
+                Piece::Top(t) => top.pack_prims[t as usize * p + i % p],
+                Piece::Part(k) => parts[k as usize].pack_prims[j * p + i % p],
+            }
+        },
+        |a, _| a,
+    );
+}
+
+/// Where a stretch of the emitted layout comes from: one node or pack of the top tree, or a
+/// whole part.
+#[derive(Clone, Copy)]
+enum Piece {
+    Top(u32),
+    Part(u32),
+}
+
+/// The serial emission's order of the top tree's nodes and packs and of the parts: each
+/// piece's first node and first pack.
+struct PartsLayout {
+    /// `(first node, piece)` in layout order.
+    node_pieces: Vec<(usize, Piece)>,
+    /// `(first pack, piece)` in layout order.
+    pack_pieces: Vec<(usize, Piece)>,
+    /// Where each of the top's nodes and packs goes.
+    top_node_at: Vec<u32>,
+    top_pack_at: Vec<u32>,
+    /// Where each part's nodes and packs start.
+    part_node_at: Vec<u32>,
+    part_pack_at: Vec<u32>,
+    /// Totals.
+    nodes: usize,
+    packs: usize,
+}
+
+impl PartsLayout {
+    /// Replays the serial emission over the top tree: a wide node is placed, then its slots
+    /// in order, each a leaf's packs, a part, or a node of the top placed the same way.
+    fn new<const W: usize>(top: &WideBvh<W>, parts: &[WideBvh<W>], p: usize) -> Self {
+        let mut layout = Self {
+            node_pieces: Vec::new(),
+            pack_pieces: Vec::new(),
+            top_node_at: vec![0; top.nodes.len()],
+            top_pack_at: vec![0; top.pack_prims.len() / p],
+            part_node_at: vec![0; parts.len()],
+            part_pack_at: vec![0; parts.len()],
+            nodes: 0,
+            packs: 0,
+        };
+        layout.place(top, parts, p, 0);
+        layout
+            .node_pieces
+            .push((layout.nodes, Piece::Top(u32::MAX)));
+        layout
+            .pack_pieces
+            .push((layout.packs, Piece::Top(u32::MAX)));
+        layout
+    }
+
+    fn place<const W: usize>(
+        &mut self,
+        top: &WideBvh<W>,
+        parts: &[WideBvh<W>],
+        p: usize,
+        t: usize,
+    ) {
+        self.top_node_at[t] = self.nodes as u32;
+        self.node_pieces.push((self.nodes, Piece::Top(t as u32)));
+        self.nodes += 1;
+        for &c in &top.nodes[t].children {
+            if c == ChildRef::EMPTY {
+                continue;
+            }
+            if c.is_leaf() {
+                let (first, count) = c.packs();
+                for f in first..first + count {
+                    self.top_pack_at[f] = self.packs as u32;
+                    self.pack_pieces.push((self.packs, Piece::Top(f as u32)));
+                    self.packs += 1;
+                }
+            } else if c.index() < top.nodes.len() {
+                self.place(top, parts, p, c.index());
+            } else {
+                let k = c.index() - top.nodes.len();
+                self.part_node_at[k] = self.nodes as u32;
+                self.part_pack_at[k] = self.packs as u32;
+                self.node_pieces.push((self.nodes, Piece::Part(k as u32)));
+                self.pack_pieces.push((self.packs, Piece::Part(k as u32)));
+                self.nodes += parts[k].nodes.len();
+                self.packs += parts[k].pack_prims.len() / p;
+            }
+        }
+    }
+}
+
+/// The piece that holds entry `i` of the layout (`pieces` sorted by first entry, ending with
+/// the total) and `i`'s place in it. `seg` caches the last piece found: a chunk's entries
+/// run through the pieces in order.
+#[inline]
+fn locate(pieces: &[(usize, Piece)], i: usize, seg: &mut usize) -> (Piece, usize) {
+    if !(pieces[*seg].0 <= i && i < pieces[*seg + 1].0) {
+        *seg = pieces.partition_point(|&(s, _)| s <= i) - 1;
+    }
+    (pieces[*seg].1, i - pieces[*seg].0)
 }
 
 /// Fills the DP table bottom-up, subtrees in parallel near the root (the binary layout does
 /// not promise where a subtree's nodes are, so each node's entry is stored by its own task).
 fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Splits> {
     let p = o.pack_width.max(1) as u32;
-    let table: Vec<Splits> = (0..bvh.nodes.len()).map(|_| AtomicU64::new(0)).collect();
+    // Zeroed in parallel: the table is fresh memory, which the kernel clears page by page
+    // in whichever thread first writes it.
+    let mut table: Vec<Splits> = Vec::new();
+    crate::memory::par_fill(
+        &mut table,
+        bvh.nodes.len(),
+        1 << 14,
+        || (),
+        |_, _| AtomicU64::new(0),
+        |_, _| (),
+    );
     let solver = Solver::<W> {
         nodes: &bvh.nodes,
         o,
@@ -331,11 +548,46 @@ struct Emitter<'a, const W: usize> {
     prims: Vec<u32>,
     /// Scratch: the binary nodes still to visit below that leaf.
     walk: Vec<u32>,
+    /// Depth of the wide nodes that are left out, as [`Hole`]s (`u32::MAX`: none).
+    hole_depth: u32,
+    /// The wide subtrees left out, in the order met.
+    holes: Vec<Hole>,
 }
 
-impl<const W: usize> Emitter<'_, W> {
-    /// Emits binary node `n` as a wide node (its table says internal); returns its index.
-    fn internal(&mut self, n: u32) -> u32 {
+/// A wide subtree left to be emitted apart: slot `slot` of wide node `parent` will refer to
+/// the wide node made for binary node `binary` (its box is already in place).
+struct Hole {
+    parent: u32,
+    slot: u32,
+    binary: u32,
+}
+
+impl<'a, const W: usize> Emitter<'a, W> {
+    /// An emitter into `out` that leaves the wide nodes at `hole_depth` below its first node
+    /// out, as holes.
+    fn new(
+        bvh: &'a Bvh2,
+        table: &'a [Splits],
+        options: &CollapseOptions,
+        out: &'a mut WideBvh<W>,
+        hole_depth: u32,
+    ) -> Self {
+        Self {
+            bvh,
+            table,
+            p: options.pack_width.max(1),
+            unique: options.unique_prims,
+            out,
+            prims: Vec::new(),
+            walk: Vec::new(),
+            hole_depth,
+            holes: Vec::new(),
+        }
+    }
+
+    /// Emits binary node `n` as a wide node `depth` levels below the first one emitted (its
+    /// table says internal); returns its index.
+    fn internal(&mut self, n: u32, depth: u32) -> u32 {
         let node = &self.bvh.nodes[n as usize];
         let k = splits(&self.table[n as usize])[0] as usize;
         // At most W slots; an array, since this runs once per wide node.
@@ -348,8 +600,15 @@ impl<const W: usize> Emitter<'_, W> {
             let child = &self.bvh.nodes[c as usize];
             let r = if splits(&self.table[c as usize])[0] == 0 {
                 self.leaf(c)
+            } else if depth + 1 >= self.hole_depth {
+                self.holes.push(Hole {
+                    parent: index,
+                    slot: s as u32,
+                    binary: c,
+                });
+                ChildRef::EMPTY
             } else {
-                ChildRef::node(self.internal(c))
+                ChildRef::node(self.internal(c, depth + 1))
             };
             self.out.nodes[index as usize].set_child(s, &child.bounds, r);
         }
@@ -561,6 +820,66 @@ mod tests {
         let co = CollapseOptions::for_pack_width(4);
         check::<8>(&boxes, &opts, &co);
         check::<4>(&boxes, &opts, &co);
+    }
+
+    #[test]
+    fn emission_in_parts_lays_out_the_serial_tree() {
+        let pool = |n| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap()
+        };
+        let (serial, parallel) = (pool(1), pool(3));
+        let mut cases: Vec<(Vec<Aabb>, BuildOptions)> =
+            [Builder::Lbvh, Builder::Binned, Builder::Sbvh]
+                .into_iter()
+                .map(|b| (random_boxes(40_000, 5), BuildOptions::with_builder(b)))
+                .collect();
+        // Leaves of about 50 primitives, some too large for one wide leaf of 4-wide packs, so
+        // they become small subtrees of wide nodes.
+        let big_leaves = BuildOptions {
+            max_depth: 13,
+            max_leaf_size: 10_000,
+            ..BuildOptions::default()
+        };
+        cases.push((random_boxes(400_000, 6), big_leaves));
+        for (boxes, opts) in &cases {
+            let bvh = build_bvh2(boxes, opts);
+            assert!(bvh.nodes.len() >= SERIAL_BELOW, "{:?}", opts.builder);
+            if opts.max_depth == 13 {
+                let wide_leaf = ChildRef::MAX_LEAF_PACKS * 4;
+                assert!(bvh.nodes.iter().any(|n| n.is_leaf() && n.count > wide_leaf));
+            }
+            for co in [
+                CollapseOptions::for_pack_width(4),
+                CollapseOptions {
+                    max_leaf_packs: 1,
+                    unique_prims: !opts.builder.splits_primitives(),
+                    ..CollapseOptions::for_pack_width(8)
+                },
+            ] {
+                let a = serial.install(|| collapse::<8>(&bvh, &co)).unwrap();
+                let b = parallel.install(|| collapse::<8>(&bvh, &co)).unwrap();
+                assert!(
+                    a.nodes == b.nodes && a.pack_prims == b.pack_prims,
+                    "{:?}",
+                    opts.builder
+                );
+                let a = serial.install(|| collapse::<4>(&bvh, &co)).unwrap();
+                let b = parallel.install(|| collapse::<4>(&bvh, &co)).unwrap();
+                assert!(
+                    a.nodes == b.nodes && a.pack_prims == b.pack_prims,
+                    "{:?}",
+                    opts.builder
+                );
+                if opts.builder.splits_primitives() {
+                    b.validate_clipped(Some(boxes)).unwrap();
+                } else {
+                    b.validate(Some(boxes)).unwrap();
+                }
+            }
+        }
     }
 
     /// The textbook recurrence of the module docs, in f64 with branches: `cost(n, 1..=W)`.

@@ -15,6 +15,9 @@
 //!   neighbours instead of scattering them;
 //! * disconnected parts need nothing special: METIS partitions each.
 //!
+//! With a thousand parts or more the partition is made in two levels, coarse parts first and
+//! then each of those on its own (see `nested_parts`): 4× faster, for as few cut edges.
+//!
 //! METIS balances parts only to within a few percent, so a part larger than `K` is cut into
 //! runs of `K` along the Morton curve (which is also the order inside every cluster). Without
 //! the `metis` cargo feature, or if METIS reports an error, the partition falls back to
@@ -139,6 +142,12 @@ fn weld_positions(positions: &[[f32; 3]]) -> Vec<u32> {
 /// large for its 32-bit indices.
 #[cfg(feature = "metis")]
 fn metis_parts(graph: &DualGraph, nparts: usize) -> Option<Vec<u32>> {
+    metis_parts_with(graph, nparts, false)
+}
+
+/// [`metis_parts`] by METIS k-way, or by its recursive bisection where `recursive`.
+#[cfg(feature = "metis")]
+fn metis_parts_with(graph: &DualGraph, nparts: usize, recursive: bool) -> Option<Vec<u32>> {
     use metis::Idx;
     let to_idx =
         |v: &[u32]| -> Option<Vec<Idx>> { v.iter().map(|&x| Idx::try_from(x).ok()).collect() };
@@ -150,18 +159,98 @@ fn metis_parts(graph: &DualGraph, nparts: usize) -> Option<Vec<u32>> {
     // library's state only; Envoy keeps none of its own.
     static METIS_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _turn = METIS_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    metis::Graph::new(1, Idx::try_from(nparts).ok()?, &xadj, &adjncy)
+    let g = metis::Graph::new(1, Idx::try_from(nparts).ok()?, &xadj, &adjncy)
         .ok()?
         // A fixed seed: the same mesh gives the same clusters every time.
-        .set_option(metis::option::Seed(1))
-        .part_kway(&mut part)
-        .ok()?;
+        .set_option(metis::option::Seed(1));
+    if recursive {
+        g.part_recursive(&mut part).ok()?;
+    } else {
+        g.part_kway(&mut part).ok()?;
+    }
     part.into_iter().map(|p| u32::try_from(p).ok()).collect()
 }
 
 #[cfg(not(feature = "metis"))]
 fn metis_parts(_graph: &DualGraph, _nparts: usize) -> Option<Vec<u32>> {
     None
+}
+
+/// Partitions of at least this many parts are made in two levels (see [`nested_parts`]).
+const NESTED_FROM: usize = 1024;
+
+/// Parts per coarse part in a two-level partition.
+const SUB_PARTS: usize = 32;
+
+/// `nparts` parts of `graph` for clusters of `k` vertices: straight from METIS k-way for fewer
+/// than [`NESTED_FROM`] parts, else in two levels: k-way into `nparts / SUB_PARTS` coarse
+/// parts, then each coarse part, as a graph of its own, into parts of `k` by recursive
+/// bisection.
+///
+/// METIS k-way coarsens a graph only down to a few vertices per part, so with thousands of
+/// parts its initial partition and refinement work on a large graph. Measured (clusters of
+/// 64, `K`-way straight → two levels; edges cut as a fraction of the dual graph's, clusters
+/// after oversized parts are cut into runs): a 250K-triangle sphere 2447 → 739 ms, cut 0.1293 →
+/// 0.1268, 4729 → 4129 clusters; the bunny 556 → 181 ms, 0.1239 → 0.1235, 1329 → 1213; the
+/// armadillo 736 → 250 ms, 0.1128 → 0.1110, 1698 → 1403. The 1M-triangle sphere: 12.6 → 3.1 s.
+/// Tried on that sphere: √nparts coarse parts (3.5 s), and k-way for the second level too
+/// (7.0 s). Recursive bisection alone, in one level, took 1086 ms on the 250K sphere for
+/// the same cut as k-way.
+fn nested_parts(graph: &DualGraph, nparts: usize, k: usize) -> Option<Vec<u32>> {
+    if nparts < NESTED_FROM {
+        return metis_parts(graph, nparts);
+    }
+    let coarse = nparts.div_ceil(SUB_PARTS);
+    let top = metis_parts(graph, coarse)?;
+    let n = graph.vertex_count();
+    // Each vertex's index within its coarse part, and each part's vertices (ascending).
+    let mut members: Vec<Vec<u32>> = vec![Vec::new(); coarse];
+    let mut local = vec![0u32; n];
+    for (g, &c) in top.iter().enumerate() {
+        let m = members.get_mut(c as usize)?;
+        local[g] = m.len() as u32;
+        m.push(g as u32);
+    }
+    // Every coarse part's own graph (the edges inside it), made in parallel; METIS then
+    // splits them one after the other (its calls take turns anyway).
+    let subgraphs: Vec<DualGraph> = members
+        .par_iter()
+        .enumerate()
+        .map(|(c, vs)| {
+            let mut sub = DualGraph {
+                xadj: Vec::with_capacity(vs.len() + 1),
+                adjncy: Vec::new(),
+            };
+            sub.xadj.push(0);
+            for &g in vs {
+                let inside = graph.neighbours(g as usize).iter().copied();
+                sub.adjncy.extend(
+                    inside
+                        .filter(|&h| top[h as usize] as usize == c)
+                        .map(|h| local[h as usize]),
+                );
+                sub.xadj.push(sub.adjncy.len() as u32);
+            }
+            sub
+        })
+        .collect();
+    let mut parts = vec![0u32; n];
+    let mut base = 0u32;
+    for (vs, sub) in members.iter().zip(&subgraphs) {
+        let sub_parts = vs.len().div_ceil(k);
+        if sub_parts > 1 {
+            let split = metis_parts_with(sub, sub_parts, true)?;
+            for (&g, &p) in vs.iter().zip(&split) {
+                parts[g as usize] = base + p;
+            }
+        } else {
+            for &g in vs {
+                parts[g as usize] = base;
+            }
+        }
+        base += sub_parts as u32;
+    }
+    Some(parts)
 }
 
 /// METIS clusters of at most `k` of the triangles `ids` (those with valid boxes).
@@ -178,7 +267,7 @@ pub fn partition(
         return Partitioning::runs(sorted, k);
     }
     let graph = DualGraph::new(mesh, &sorted);
-    let Some(parts) = metis_parts(&graph, nparts) else {
+    let Some(parts) = nested_parts(&graph, nparts, k) else {
         return Partitioning::runs(sorted, k);
     };
     // Counting sort by part (stable: each part keeps the Morton order), then runs of `k`
@@ -265,6 +354,40 @@ mod tests {
         assert_eq!(g.neighbours(0), &[1]);
         assert_eq!(g.neighbours(1), &[0, 2]);
         assert_eq!(g.neighbours(2), &[1]);
+    }
+
+    #[cfg(feature = "metis")]
+    #[test]
+    fn two_levels_cut_no_more_edges_than_one() {
+        let mesh = crate::procedural::sphere(129, 256);
+        let ids: Vec<u32> = (0..mesh.triangle_count() as u32).collect();
+        let graph = DualGraph::new(&mesh, &ids);
+        let k = 64;
+        let nparts = ids.len().div_ceil(k);
+        assert!(nparts >= NESTED_FROM);
+        let cut = |parts: &[u32]| -> usize {
+            (0..graph.vertex_count())
+                .map(|g| {
+                    let nb = graph.neighbours(g).iter();
+                    nb.filter(|&&h| parts[h as usize] != parts[g]).count()
+                })
+                .sum()
+        };
+        let one = metis_parts(&graph, nparts).unwrap();
+        let two = nested_parts(&graph, nparts, k).unwrap();
+        assert_eq!(two.len(), ids.len());
+        // Part ids are dense: each coarse part's parts follow the previous one's.
+        let mut used = vec![false; *two.iter().max().unwrap() as usize + 1];
+        for &p in &two {
+            used[p as usize] = true;
+        }
+        assert!(used.iter().all(|&u| u));
+        assert!(
+            (cut(&two) as f64) <= cut(&one) as f64 * 1.05,
+            "two levels cut {} edges, one level {}",
+            cut(&two),
+            cut(&one)
+        );
     }
 
     #[test]

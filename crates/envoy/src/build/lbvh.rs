@@ -398,8 +398,11 @@ fn build_with<K: LbvhKey>(
     debug_assert!((1..=MAX_PRIMS).contains(&n));
     if out.prim_indices.len() < n {
         reserve_fresh(&mut out.prim_indices, n);
+        let more = n - out.prim_indices.len();
+        out.prim_indices
+            .par_extend(rayon::iter::repeat_n(0, more).with_min_len(1 << 16));
     }
-    out.prim_indices.resize(n, 0);
+    out.prim_indices.truncate(n);
     if n == 1 {
         out.nodes.clear();
         let id = keys[0].id();

@@ -158,8 +158,15 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
         })
         .collect();
 
-    // Every slot is written by the pass before it is read, so the contents do not matter.
-    tmp.resize(n, K::default());
+    // Every slot is written by the pass before it is read, so the contents do not matter; a
+    // fresh buffer is filled in parallel (its pages are cleared by whichever thread first
+    // writes them).
+    if tmp.len() < n {
+        let more = n - tmp.len();
+        tmp.par_extend(rayon::iter::repeat_n(K::default(), more));
+    } else {
+        tmp.truncate(n);
+    }
 
     let Some(top) = (0..shifts.len()).rev().find(|&d| varies[d]) else {
         return;

@@ -49,6 +49,13 @@
 //! at the cost of one more copy of the wide tree, which only pays on more than one thread.
 //! Measured (1M sphere, LBVH tree, fresh `collapse` into BVH8, two threads, three runs of 21
 //! alternating builds, medians): 50.0 / 59.9 / 61.0 → 43.8 / 50.4 / 50.2 ms.
+//!
+//! Fresh memory is a large part of a fresh build, and on this KVM guest a 4 KiB page fault
+//! costs about 2 µs (the whole LBVH build of the 1M sphere without huge pages: 177–204 →
+//! 255–311 ms on one thread). So the wide leaves' primitive ids go to huge pages too, and the
+//! parts share a few large buffers instead of a vector each (vectors of a few hundred KiB
+//! never reach a huge page): 4 KiB faults per whole build on two threads 7.5K → 4.6K (one
+//! thread: 2.1K).
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
@@ -158,8 +165,10 @@ pub fn collapse_into<const W: usize>(
     // leaves), so this capacity is rarely exceeded; unused capacity is only address space.
     crate::memory::reserve_huge(&mut out.nodes, bvh.nodes.len() / 2 + 16);
     // Leaves pack whole binary leaves, so at most one partial pack per binary leaf.
-    out.pack_prims
-        .reserve(leaf_prims + (p - 1) * bvh.nodes.len().div_ceil(2));
+    crate::memory::reserve_huge(
+        &mut out.pack_prims,
+        leaf_prims + (p - 1) * bvh.nodes.len().div_ceil(2),
+    );
     let table = solve::<W>(bvh, options);
     let root = &bvh.nodes[0];
     if splits(&table[0])[0] == 0 {
@@ -210,27 +219,52 @@ fn emit_in_parts<const W: usize>(
         emit.internal(0, 0);
         emit.holes
     };
-    // Room for twice a part's share, so that a part rarely grows by copying (unused room is
-    // address space, not memory).
-    let share = |total: usize| 2 * total / holes.len().max(1) + 64;
-    let parts: Vec<WideBvh<W>> = holes
+    // The parts go into a few large buffers, one per rayon fold (about one per thread), each
+    // with room for the whole tree, on huge pages: a vector per part would be too small for a
+    // huge page and fault in 4 KiB pages (on the 2-core EPYC, about 2 µs each). Unused room is
+    // address space, not memory.
+    let room_nodes = bvh.nodes.len() / (W - 1) + 64;
+    let room_prims = bvh.prim_indices.len() + (p - 1) * bvh.nodes.len().div_ceil(2) + 64;
+    let per_fold = holes.len().div_ceil(2 * rayon::current_num_threads());
+    let folded: Vec<(WideBvh<W>, Vec<(usize, Span)>)> = holes
         .par_iter()
-        .map(|h| {
-            let mut part = fresh();
-            part.nodes = crate::memory::huge_vec(share(bvh.nodes.len() / 2));
-            part.pack_prims =
-                crate::memory::huge_vec(share(bvh.prim_indices.len() + bvh.nodes.len()));
-            Emitter::new(bvh, table, options, &mut part, u32::MAX).internal(h.binary, 0);
-            part
-        })
+        .enumerate()
+        .with_min_len(per_fold)
+        .fold(
+            || {
+                let mut buf = fresh();
+                buf.nodes = crate::memory::huge_vec(room_nodes);
+                buf.pack_prims = crate::memory::huge_vec(room_prims);
+                (buf, Vec::new())
+            },
+            |(mut buf, mut spans), (k, h)| {
+                let (nodes, packs) = (buf.nodes.len(), buf.pack_prims.len() / p);
+                Emitter::new(bvh, table, options, &mut buf, u32::MAX).internal(h.binary, 0);
+                let span = Span {
+                    buffer: 0,
+                    nodes: nodes..buf.nodes.len(),
+                    packs: packs..buf.pack_prims.len() / p,
+                };
+                spans.push((k, span));
+                (buf, spans)
+            },
+        )
         .collect();
+    let mut spans = vec![Span::default(); holes.len()];
+    let mut bufs = Vec::with_capacity(folded.len());
+    for (b, (buf, list)) in folded.into_iter().enumerate() {
+        for (k, span) in list {
+            spans[k] = Span { buffer: b, ..span };
+        }
+        bufs.push(buf);
+    }
     // A hole's slot names its part as a node index past the top's own nodes.
     let top_nodes = top.nodes.len();
     for (k, h) in holes.iter().enumerate() {
         top.nodes[h.parent as usize].children[h.slot as usize] =
             ChildRef::node((top_nodes + k) as u32);
     }
-    let layout = PartsLayout::new(&top, &parts, p);
+    let layout = PartsLayout::new(&top, &spans);
     let chunk = 1 << 10;
     crate::memory::par_fill(
         &mut out.nodes,
@@ -241,7 +275,10 @@ fn emit_in_parts<const W: usize>(
             let (piece, j) = locate(&layout.node_pieces, i, seg);
             let mut node = match piece {
                 Piece::Top(t) => top.nodes[t as usize],
-                Piece::Part(k) => parts[k as usize].nodes[j],
+                Piece::Part(k) => {
+                    let span = &spans[k as usize];
+                    bufs[span.buffer].nodes[span.nodes.start + j]
+                }
             };
             for c in &mut node.children {
                 if *c == ChildRef::EMPTY {
@@ -258,10 +295,12 @@ fn emit_in_parts<const W: usize>(
                     Piece::Top(_) => ChildRef::node(layout.part_node_at[c.index() - top_nodes]),
                     Piece::Part(k) if c.is_leaf() => {
                         let (first, count) = c.packs();
+                        let first = first - spans[k as usize].packs.start;
                         ChildRef::leaf(first as u32 + layout.part_pack_at[k as usize], count as u32)
                     }
                     Piece::Part(k) => {
-                        ChildRef::node(c.index() as u32 + layout.part_node_at[k as usize])
+                        let index = c.index() - spans[k as usize].nodes.start;
+                        ChildRef::node(index as u32 + layout.part_node_at[k as usize])
                     }
                 };
             }
@@ -278,7 +317,10 @@ fn emit_in_parts<const W: usize>(
             let (piece, j) = locate(&layout.pack_pieces, i / p, seg);
             match piece {
                 Piece::Top(t) => top.pack_prims[t as usize * p + i % p],
-                Piece::Part(k) => parts[k as usize].pack_prims[j * p + i % p],
+                Piece::Part(k) => {
+                    let span = &spans[k as usize];
+                    bufs[span.buffer].pack_prims[(span.packs.start + j) * p + i % p]
+                }
             }
         },
         |a, _| a,
@@ -291,6 +333,14 @@ fn emit_in_parts<const W: usize>(
 enum Piece {
     Top(u32),
     Part(u32),
+}
+
+/// Where one part was emitted: its buffer, and its nodes and packs there.
+#[derive(Clone, Debug, Default)]
+struct Span {
+    buffer: usize,
+    nodes: std::ops::Range<usize>,
+    packs: std::ops::Range<usize>,
 }
 
 /// The serial emission's order of the top tree's nodes and packs and of the parts: each
@@ -314,18 +364,18 @@ struct PartsLayout {
 impl PartsLayout {
     /// Replays the serial emission over the top tree: a wide node is placed, then its slots
     /// in order, each a leaf's packs, a part, or a node of the top placed the same way.
-    fn new<const W: usize>(top: &WideBvh<W>, parts: &[WideBvh<W>], p: usize) -> Self {
+    fn new<const W: usize>(top: &WideBvh<W>, parts: &[Span]) -> Self {
         let mut layout = Self {
             node_pieces: Vec::new(),
             pack_pieces: Vec::new(),
             top_node_at: vec![0; top.nodes.len()],
-            top_pack_at: vec![0; top.pack_prims.len() / p],
+            top_pack_at: vec![0; top.pack_count()],
             part_node_at: vec![0; parts.len()],
             part_pack_at: vec![0; parts.len()],
             nodes: 0,
             packs: 0,
         };
-        layout.place(top, parts, p, 0);
+        layout.place(top, parts, 0);
         layout
             .node_pieces
             .push((layout.nodes, Piece::Top(u32::MAX)));
@@ -335,13 +385,7 @@ impl PartsLayout {
         layout
     }
 
-    fn place<const W: usize>(
-        &mut self,
-        top: &WideBvh<W>,
-        parts: &[WideBvh<W>],
-        p: usize,
-        t: usize,
-    ) {
+    fn place<const W: usize>(&mut self, top: &WideBvh<W>, parts: &[Span], t: usize) {
         self.top_node_at[t] = self.nodes as u32;
         self.node_pieces.push((self.nodes, Piece::Top(t as u32)));
         self.nodes += 1;
@@ -357,7 +401,7 @@ impl PartsLayout {
                     self.packs += 1;
                 }
             } else if c.index() < top.nodes.len() {
-                self.place(top, parts, p, c.index());
+                self.place(top, parts, c.index());
             } else {
                 let k = c.index() - top.nodes.len();
                 self.part_node_at[k] = self.nodes as u32;
@@ -365,7 +409,7 @@ impl PartsLayout {
                 self.node_pieces.push((self.nodes, Piece::Part(k as u32)));
                 self.pack_pieces.push((self.packs, Piece::Part(k as u32)));
                 self.nodes += parts[k].nodes.len();
-                self.packs += parts[k].pack_prims.len() / p;
+                self.packs += parts[k].packs.len();
             }
         }
     }

@@ -191,7 +191,7 @@ const PART_DEPTH: u32 = 2;
 
 /// Emits a large tree in parts, in parallel, into the same layout as the serial emission:
 /// the top [`PART_DEPTH`] levels of wide nodes first, into a small tree of their own; then
-/// every subtree below them as a task of its own, into vectors of its own; last, the pieces
+/// every subtree below them as a task of its own, into a few shared buffers; last, the pieces
 /// are copied into `out` in parallel, each where the serial depth-first pre-order puts it,
 /// their child references moved to match.
 ///
@@ -219,10 +219,11 @@ fn emit_in_parts<const W: usize>(
         emit.internal(0, 0);
         emit.holes
     };
-    // The parts go into a few large buffers, one per rayon fold (about one per thread), each
-    // with room for the whole tree, on huge pages: a vector per part would be too small for a
-    // huge page and fault in 4 KiB pages (on the 2-core EPYC, about 2 µs each). Unused room is
-    // address space, not memory.
+    // The parts go into a few large buffers, one per rayon fold (two per thread), on huge
+    // pages: a vector per part would be too small for a huge page and fault in 4 KiB pages (on
+    // the 2-core EPYC, about 2 µs each). Each has room for about the whole wide tree (a wide
+    // node stands for up to W − 1 binary internal nodes; a buffer that needs more grows).
+    // Unused room is address space, not memory.
     let room_nodes = bvh.nodes.len() / (W - 1) + 64;
     let room_prims = bvh.prim_indices.len() + (p - 1) * bvh.nodes.len().div_ceil(2) + 64;
     let per_fold = holes.len().div_ceil(2 * rayon::current_num_threads());
@@ -903,20 +904,17 @@ mod tests {
                     ..CollapseOptions::for_pack_width(8)
                 },
             ] {
-                let a = serial.install(|| collapse::<8>(&bvh, &co)).unwrap();
-                let b = parallel.install(|| collapse::<8>(&bvh, &co)).unwrap();
-                assert!(
-                    a.nodes == b.nodes && a.pack_prims == b.pack_prims,
-                    "{:?}",
-                    opts.builder
-                );
-                let a = serial.install(|| collapse::<4>(&bvh, &co)).unwrap();
-                let b = parallel.install(|| collapse::<4>(&bvh, &co)).unwrap();
-                assert!(
-                    a.nodes == b.nodes && a.pack_prims == b.pack_prims,
-                    "{:?}",
-                    opts.builder
-                );
+                fn same_on_both<const W: usize>(
+                    pools: [&rayon::ThreadPool; 2],
+                    bvh: &Bvh2,
+                    co: &CollapseOptions,
+                ) -> WideBvh<W> {
+                    let [a, b] = pools.map(|p| p.install(|| collapse::<W>(bvh, co)).unwrap());
+                    assert!(a.nodes == b.nodes && a.pack_prims == b.pack_prims);
+                    b
+                }
+                same_on_both::<8>([&serial, &parallel], &bvh, &co);
+                let b = same_on_both::<4>([&serial, &parallel], &bvh, &co);
                 if opts.builder.splits_primitives() {
                     b.validate_clipped(Some(boxes)).unwrap();
                 } else {

@@ -140,7 +140,6 @@ fn weld_positions(positions: &[[f32; 3]]) -> Vec<u32> {
 
 /// Parts of `graph`'s vertices from METIS k-way, or `None` if METIS fails or the graph is too
 /// large for its 32-bit indices.
-#[cfg(feature = "metis")]
 fn metis_parts(graph: &DualGraph, nparts: usize) -> Option<Vec<u32>> {
     metis_parts_with(graph, nparts, false)
 }
@@ -172,7 +171,7 @@ fn metis_parts_with(graph: &DualGraph, nparts: usize, recursive: bool) -> Option
 }
 
 #[cfg(not(feature = "metis"))]
-fn metis_parts(_graph: &DualGraph, _nparts: usize) -> Option<Vec<u32>> {
+fn metis_parts_with(_graph: &DualGraph, _nparts: usize, _recursive: bool) -> Option<Vec<u32>> {
     None
 }
 

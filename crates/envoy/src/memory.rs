@@ -32,6 +32,23 @@ pub(crate) fn reserve_huge<T>(v: &mut Vec<T>, capacity: usize) {
     }
 }
 
+/// Makes `v` `n` entries long, for a buffer whose contents the caller overwrites: entries past
+/// the old length are `value`, written in parallel (fresh pages are then cleared by all
+/// threads, not one), and a buffer too small for `n` is first replaced by a fresh one on huge
+/// pages ([`huge_vec`]), its old contents dropped.
+pub(crate) fn par_resize<T: Clone + Send + Sync>(v: &mut Vec<T>, n: usize, value: T) {
+    use rayon::prelude::*;
+    if v.len() < n {
+        if v.capacity() < n {
+            *v = huge_vec(n);
+        }
+        let more = n - v.len();
+        v.par_extend(rayon::iter::repeat_n(value, more).with_min_len(1 << 16));
+    } else {
+        v.truncate(n);
+    }
+}
+
 /// Replaces the contents of `v` with `n` entries made in parallel: the entries are cut into
 /// chunks of `chunk`, each chunk starts a state from `init`, entry `i` is `item(i, &mut state)`,
 /// and the chunks' states are combined with `reduce` (which must be associative) into the
@@ -119,6 +136,23 @@ mod tests {
             reserve_huge(&mut v, n + 10);
             assert!(v.capacity() >= n + 10);
         }
+    }
+
+    #[test]
+    fn par_resize_grows_and_shrinks_like_resize() {
+        let mut v: Vec<u32> = Vec::new();
+        par_resize(&mut v, 200_000, 7);
+        assert_eq!(v.len(), 200_000);
+        assert!(v.iter().all(|&x| x == 7));
+        v[0] = 1;
+        par_resize(&mut v, 100, 9);
+        assert_eq!((v.len(), v[0], v[99]), (100, 1, 7));
+        // Within its capacity the prefix is kept; past it the buffer is fresh.
+        par_resize(&mut v, 150_000, 9);
+        assert_eq!((v[0], v[99], v[100], v[149_999]), (1, 7, 9, 9));
+        par_resize(&mut v, 300_000, 5);
+        assert_eq!(v.len(), 300_000);
+        assert!(v.iter().all(|&x| x == 5));
     }
 
     #[test]

@@ -396,13 +396,7 @@ fn build_with<K: LbvhKey>(
 
     let n = keys.len();
     debug_assert!((1..=MAX_PRIMS).contains(&n));
-    if out.prim_indices.len() < n {
-        reserve_fresh(&mut out.prim_indices, n);
-        let more = n - out.prim_indices.len();
-        out.prim_indices
-            .par_extend(rayon::iter::repeat_n(0, more).with_min_len(1 << 16));
-    }
-    out.prim_indices.truncate(n);
+    crate::memory::par_resize(&mut out.prim_indices, n, 0);
     if n == 1 {
         out.nodes.clear();
         let id = keys[0].id();

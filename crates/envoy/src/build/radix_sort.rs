@@ -158,15 +158,8 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
         })
         .collect();
 
-    // Every slot is written by the pass before it is read, so the contents do not matter; a
-    // fresh buffer is filled in parallel (its pages are cleared by whichever thread first
-    // writes them).
-    if tmp.len() < n {
-        let more = n - tmp.len();
-        tmp.par_extend(rayon::iter::repeat_n(K::default(), more));
-    } else {
-        tmp.truncate(n);
-    }
+    // Every slot is written by the pass before it is read, so the contents do not matter.
+    crate::memory::par_resize(tmp, n, K::default());
 
     let Some(top) = (0..shifts.len()).rev().find(|&d| varies[d]) else {
         return;

@@ -44,7 +44,7 @@
 //! nodes and packs per slot count carried up with the costs), gave the same trees bit for bit
 //! and halved the emission on two threads (16 ms), but the larger per-node state slowed the DP
 //! from about 30 to 42 ms, so the collapse was slower on one thread (54 → 73 ms) and no faster
-//! on two. So on several threads the subtrees are emitted apart instead, into vectors of their
+//! on two. So on several threads the subtrees are emitted apart instead, into buffers of their
 //! own, and copied into place afterwards (see `emit_in_parts`): the same layout, bit for bit,
 //! at the cost of one more copy of the wide tree, which only pays on more than one thread.
 //! Measured (1M sphere, LBVH tree, fresh `collapse` into BVH8, two threads, three runs of 21
@@ -54,12 +54,14 @@
 //! costs about 2 µs (the whole LBVH build of the 1M sphere without huge pages: 177–204 →
 //! 255–311 ms on one thread). So the wide leaves' primitive ids go to huge pages too, and the
 //! parts share a few large buffers instead of a vector each (vectors of a few hundred KiB
-//! never reach a huge page): 4 KiB faults per whole build on two threads 7.5K → 4.6K (one
-//! thread: 2.1K).
+//! never reach a huge page). 4 KiB faults per whole build: with a vector per part, 7.5K on
+//! two threads; now 4.6–5.4K, against 4.3K with the serial emission before these changes
+//! (one thread: 3.2K before, 2.1–2.5K now).
 
 use super::wide::{ChildRef, WideBvh, WideNode};
 use super::{Bvh2, Bvh2Node};
 use envoy_math::Aabb;
+use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// The constants of the collapse's cost model and its leaf-size limit.
@@ -149,7 +151,6 @@ pub fn collapse_into<const W: usize>(
     if bvh.is_empty() {
         return Ok(());
     }
-    use rayon::prelude::*;
     let leaf_prims = bvh
         .nodes
         .par_iter()
@@ -205,7 +206,6 @@ fn emit_in_parts<const W: usize>(
     options: &CollapseOptions,
     out: &mut WideBvh<W>,
 ) {
-    use rayon::prelude::*;
     let p = out.pack_width;
     let fresh = || WideBvh::<W> {
         nodes: Vec::new(),
@@ -227,7 +227,9 @@ fn emit_in_parts<const W: usize>(
     let room_nodes = bvh.nodes.len() / (W - 1) + 64;
     let room_prims = bvh.prim_indices.len() + (p - 1) * bvh.nodes.len().div_ceil(2) + 64;
     let per_fold = holes.len().div_ceil(2 * rayon::current_num_threads());
-    let folded: Vec<(WideBvh<W>, Vec<(usize, Span)>)> = holes
+    // Per fold: its buffer, and for each part in it the part's index and ranges there.
+    type Ranges = (usize, std::ops::Range<usize>, std::ops::Range<usize>);
+    let folded: Vec<(WideBvh<W>, Vec<Ranges>)> = holes
         .par_iter()
         .enumerate()
         .with_min_len(per_fold)
@@ -238,24 +240,23 @@ fn emit_in_parts<const W: usize>(
                 buf.pack_prims = crate::memory::huge_vec(room_prims);
                 (buf, Vec::new())
             },
-            |(mut buf, mut spans), (k, h)| {
-                let (nodes, packs) = (buf.nodes.len(), buf.pack_prims.len() / p);
+            |(mut buf, mut parts), (k, h)| {
+                let (nodes, packs) = (buf.nodes.len(), buf.pack_count());
                 Emitter::new(bvh, table, options, &mut buf, u32::MAX).internal(h.binary, 0);
-                let span = Span {
-                    buffer: 0,
-                    nodes: nodes..buf.nodes.len(),
-                    packs: packs..buf.pack_prims.len() / p,
-                };
-                spans.push((k, span));
-                (buf, spans)
+                parts.push((k, nodes..buf.nodes.len(), packs..buf.pack_count()));
+                (buf, parts)
             },
         )
         .collect();
     let mut spans = vec![Span::default(); holes.len()];
     let mut bufs = Vec::with_capacity(folded.len());
-    for (b, (buf, list)) in folded.into_iter().enumerate() {
-        for (k, span) in list {
-            spans[k] = Span { buffer: b, ..span };
+    for (buffer, (buf, parts)) in folded.into_iter().enumerate() {
+        for (k, nodes, packs) in parts {
+            spans[k] = Span {
+                buffer,
+                nodes,
+                packs,
+            };
         }
         bufs.push(buf);
     }

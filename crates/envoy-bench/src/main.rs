@@ -23,6 +23,7 @@ mod plots;
 mod report;
 mod rust_peers;
 mod scene;
+mod targets;
 
 #[cfg(feature = "embree")]
 mod embree;

@@ -408,6 +408,7 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
         }
     }
     s.push_str(&build_tables_markdown(rows));
+    s.push_str(&crate::targets::markdown(rows));
     s
 }
 

@@ -55,6 +55,29 @@ pub struct Check {
     pub detail: String,
 }
 
+impl Check {
+    /// A check of `value` against `bar`.
+    fn new(
+        issue: u32,
+        what: impl Into<String>,
+        (mesh, threads): (&str, impl ToString),
+        value: f64,
+        bar: Bar,
+        detail: String,
+    ) -> Self {
+        Check {
+            issue,
+            what: what.into(),
+            mesh: mesh.to_string(),
+            threads: threads.to_string(),
+            value,
+            bar: bar.show(),
+            met: bar.met(value),
+            detail,
+        }
+    }
+}
+
 /// The row of `peer` for `mesh` at `threads`.
 fn find<'a>(rows: &'a [Row], mesh: &str, threads: usize, peer: &str) -> Option<&'a Row> {
     rows.iter()
@@ -127,37 +150,49 @@ fn trace_check(
         .map(|(s, x)| format!("{s} {x:.2}×"))
         .collect::<Vec<_>>()
         .join(", ");
-    Check {
+    // The worst set meets an `AtLeast` bar exactly when every set does.
+    Check::new(
         issue,
-        what: what.to_string(),
-        mesh: mesh.to_string(),
-        threads: threads.to_string(),
-        value: worst,
-        bar: bar.show(),
-        met: ratios.iter().all(|(_, x)| bar.met(*x)),
-        detail: format!("worst: {worst_set}; {all}"),
-    }
+        what,
+        (mesh, threads),
+        worst,
+        bar,
+        format!("worst: {worst_set}; {all}"),
+    )
 }
 
 /// A build-speed target: `ours`' Mprims/s over `theirs'`.
 fn build_check(issue: u32, what: &str, ours: &Row, theirs: &Row, bar: Bar) -> Check {
+    let detail = format!(
+        "{} {:.2} vs {} {:.2} Mprims/s",
+        ours.peer,
+        ours.mprims_per_s(),
+        theirs.peer,
+        theirs.mprims_per_s()
+    );
     let x = ours.mprims_per_s() / theirs.mprims_per_s();
-    Check {
+    Check::new(
         issue,
-        what: what.to_string(),
-        mesh: ours.mesh.clone(),
-        threads: ours.threads.to_string(),
-        value: x,
-        bar: bar.show(),
-        met: bar.met(x),
-        detail: format!(
-            "{} {:.2} vs {} {:.2} Mprims/s",
-            ours.peer,
-            ours.mprims_per_s(),
-            theirs.peer,
-            theirs.mprims_per_s()
-        ),
-    }
+        what,
+        (ours.mesh.as_str(), ours.threads),
+        x,
+        bar,
+        detail,
+    )
+}
+
+/// A one-thread build-rate target: `row`'s Mprims/s against a fixed bar.
+fn rate_check(issue: u32, what: String, row: &Row, bar: f64) -> Check {
+    let detail = format!("{:.1} ms", row.build_ms());
+    let case = (row.mesh.as_str(), row.threads);
+    Check::new(
+        issue,
+        what,
+        case,
+        row.mprims_per_s(),
+        Bar::AtLeast(bar),
+        detail,
+    )
 }
 
 fn is_envoy_single(r: &Row) -> bool {
@@ -212,31 +247,14 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
         if let (Some(a), Some(b)) = (get("envoy-trbvh"), get("envoy-binned"))
             && let (Some(x), Some(y)) = (a.sah_cost, b.sah_cost)
         {
-            out.push(Check {
-                issue: 8,
-                what: "trbvh SAH cost vs binned's".into(),
-                mesh: mesh.clone(),
-                threads: t.to_string(),
-                value: x / y,
-                bar: Bar::AtMost(1.05).show(),
-                met: x / y <= 1.05,
-                detail: format!("{x:.2} vs {y:.2}"),
-            });
+            let detail = format!("{x:.2} vs {y:.2}");
+            let what = "trbvh SAH cost vs binned's";
+            out.push(Check::new(8, what, case, x / y, Bar::AtMost(1.05), detail));
         }
         if t == 1
             && let Some(a) = get("envoy-trbvh")
         {
-            let x = a.mprims_per_s();
-            out.push(Check {
-                issue: 8,
-                what: "trbvh build, Mprims/s".into(),
-                mesh: mesh.clone(),
-                threads: "1".into(),
-                value: x,
-                bar: Bar::AtLeast(10.0).show(),
-                met: x >= 10.0,
-                detail: format!("{:.1} ms", a.build_ms()),
-            });
+            out.push(rate_check(8, "trbvh build, Mprims/s".into(), a, 10.0));
         }
         // Issue 5: a clustered LBVH tracing within 10% of the unclustered reference SAH tree
         // while building at 20 Mprims/s or more on one thread.
@@ -250,17 +268,8 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
                     out.push(trace_check(5, &what, case, x, Bar::AtLeast(0.9)));
                 }
                 if t == 1 {
-                    let x = r.mprims_per_s();
-                    out.push(Check {
-                        issue: 5,
-                        what: format!("{} build, Mprims/s", r.peer),
-                        mesh: mesh.clone(),
-                        threads: "1".into(),
-                        value: x,
-                        bar: Bar::AtLeast(20.0).show(),
-                        met: x >= 20.0,
-                        detail: format!("{:.1} ms", r.build_ms()),
-                    });
+                    let what = format!("{} build, Mprims/s", r.peer);
+                    out.push(rate_check(5, what, r, 20.0));
                 }
             }
         }
@@ -310,16 +319,16 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
             find(rows, mesh, 2, "envoy-lbvh"),
         ) {
             let x = a.build_ms() / b.build_ms();
-            out.push(Check {
-                issue: 4,
-                what: "LBVH build speed-up".into(),
-                mesh: mesh.to_string(),
-                threads: "1→2".into(),
-                value: x,
-                bar: Bar::AtLeast(1.8).show(),
-                met: x >= 1.8,
-                detail: format!("{:.1} → {:.1} ms", a.build_ms(), b.build_ms()),
-            });
+            let detail = format!("{:.1} → {:.1} ms", a.build_ms(), b.build_ms());
+            let what = "LBVH build speed-up";
+            out.push(Check::new(
+                4,
+                what,
+                (mesh, "1→2"),
+                x,
+                Bar::AtLeast(1.8),
+                detail,
+            ));
         }
     }
     out.sort_by_key(|c| c.issue);

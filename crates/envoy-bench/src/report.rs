@@ -546,7 +546,7 @@ pub fn csv(rows: &[Row]) -> String {
 }
 
 /// Thread counts of `rows`, ascending.
-fn thread_counts(rows: &[&Row]) -> Vec<usize> {
+pub(crate) fn thread_counts(rows: &[&Row]) -> Vec<usize> {
     let mut t: Vec<usize> = rows.iter().map(|r| r.threads).collect();
     t.sort_unstable();
     t.dedup();
@@ -554,7 +554,7 @@ fn thread_counts(rows: &[&Row]) -> Vec<usize> {
 }
 
 /// Meshes in report order, with their triangle counts.
-fn mesh_list(rows: &[Row]) -> Vec<(&str, usize)> {
+pub(crate) fn mesh_list(rows: &[Row]) -> Vec<(&str, usize)> {
     let mut meshes: Vec<(&str, usize)> = Vec::new();
     for r in rows {
         if !meshes.iter().any(|(m, _)| *m == r.mesh) {

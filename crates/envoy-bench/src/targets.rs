@@ -6,7 +6,9 @@
 //! what those peers can show. Trace targets are stated per (mesh, threads) by their worst ray
 //! set, with every set's ratio beside it: a target is met where it holds on every set.
 
-use crate::report::{Row, SetResult};
+use crate::peers::Peer;
+use crate::report::{Row, SetResult, mesh_list, thread_counts};
+use envoy::Builder;
 use std::fmt::Write as _;
 
 /// How a measured ratio is held against its bar.
@@ -84,13 +86,12 @@ fn find<'a>(rows: &'a [Row], mesh: &str, threads: usize, peer: &str) -> Option<&
         .find(|r| r.mesh == mesh && r.threads == threads && r.peer == peer)
 }
 
-/// Meshes and thread counts of the run, in first-seen order.
-fn cases(rows: &[Row]) -> Vec<(String, usize)> {
-    let mut out: Vec<(String, usize)> = Vec::new();
-    for r in rows {
-        if !out.iter().any(|(m, t)| *m == r.mesh && *t == r.threads) {
-            out.push((r.mesh.clone(), r.threads));
-        }
+/// Meshes (in report order) and their thread counts (ascending).
+fn cases(rows: &[Row]) -> Vec<(&str, usize)> {
+    let mut out = Vec::new();
+    for (mesh, _) in mesh_list(rows) {
+        let of_mesh: Vec<&Row> = rows.iter().filter(|r| r.mesh == mesh).collect();
+        out.extend(thread_counts(&of_mesh).into_iter().map(|t| (mesh, t)));
     }
     out
 }
@@ -195,21 +196,26 @@ fn rate_check(issue: u32, what: String, row: &Row, bar: f64) -> Check {
     )
 }
 
-fn is_envoy_single(r: &Row) -> bool {
-    r.peer.starts_with("envoy-") && !r.peer.ends_with("-p16") && !r.peer.ends_with("-p8")
+/// The peer a row's name stands for (the benchmark's own parser of peer names).
+fn peer(r: &Row) -> Option<Peer> {
+    Peer::parse_list(&r.peer).ok()?.into_iter().next()
 }
 
-/// A tree over clusters built by the LBVH (`envoy-lbvh-<partition><K>`; layouts and packets
-/// have names of their own).
+/// Envoy traced one ray at a time: every layout, reinsertion and clusters; not packets.
+fn is_envoy_single(r: &Row) -> bool {
+    matches!(
+        peer(r),
+        Some(Peer::Envoy(..) | Peer::EnvoyReinsert(_) | Peer::EnvoyClustered(..))
+    )
+}
+
+/// A tree over clusters built by the LBVH (`envoy-lbvh-<partition><K>`).
 fn is_clustered_lbvh(r: &Row) -> bool {
-    r.peer.starts_with("envoy-lbvh-")
-        && r.envoy.is_none()
-        && !r.peer.ends_with("-p16")
-        && !r.peer.ends_with("-ri")
+    matches!(peer(r), Some(Peer::EnvoyClustered(Builder::Lbvh, ..)))
 }
 
 fn is_envoy_packets(r: &Row) -> bool {
-    r.peer.starts_with("envoy-") && r.peer.ends_with("-p16")
+    matches!(peer(r), Some(Peer::EnvoyPackets(_)))
 }
 
 /// Every target the run's rows can check.
@@ -218,8 +224,8 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
     let closest = |s: &SetResult| s.closest_mrays();
     let any = |s: &SetResult| s.any_mrays();
     for (mesh, t) in cases(rows) {
-        let get = |peer: &str| find(rows, &mesh, t, peer);
-        let case = (mesh.as_str(), t);
+        let get = |peer: &str| find(rows, mesh, t, peer);
+        let case = (mesh, t);
         // Issue 4: the LBVH at twice the speed of Embree's Morton builder.
         if let (Some(a), Some(b)) = (get("envoy-lbvh"), get("embree-low")) {
             out.push(build_check(
@@ -307,13 +313,7 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
         }
     }
     // Issue 4: the LBVH's speed-up from one thread to two.
-    let mut meshes: Vec<&str> = Vec::new();
-    for r in rows {
-        if !meshes.contains(&r.mesh.as_str()) {
-            meshes.push(&r.mesh);
-        }
-    }
-    for mesh in meshes {
+    for (mesh, _) in mesh_list(rows) {
         if let (Some(a), Some(b)) = (
             find(rows, mesh, 1, "envoy-lbvh"),
             find(rows, mesh, 2, "envoy-lbvh"),

@@ -274,12 +274,24 @@ const IN_FLIGHT: usize = 8;
 /// interleaved; the 1M-triangle sphere, 70 MiB: 1.92 one by one, 3.15 interleaved).
 const INTERLEAVE_MIN_BYTES: usize = 16 << 20;
 
+/// Trees smaller than this are walked one ray at a time when the rays are [`coherent`], as
+/// camera rays and shadow rays towards one light are: consecutive walks then follow nearly the
+/// same path, so a tree that fits in the last-level cache (32 MiB on the machine measured)
+/// serves them from it, and interleaving would only add its overhead. Larger trees miss the
+/// cache even on those paths, and interleaving pays as it does for incoherent rays. Measured
+/// (binned BVH8, one thread, 3·10^5 rays per set, closest-hit, one by one → interleaved, two
+/// alternating runs, 2-core EPYC with a 32 MiB L3): the 202K-triangle dragon (16 MiB)
+/// primary 11.6 / 11.8 → 11.1 / 10.9 Mrays/s, shadow 4.00 / 3.98 → 3.93 / 3.92; a 360K
+/// sphere (26 MiB) about even; a 640K sphere (46 MiB) primary 10.2 / 9.8 → 10.4 / 10.2,
+/// shadow 3.89 / 3.65 → 4.17 / 4.08; the 1M sphere (70 MiB) primary 10.2 → 10.6, shadow
+/// 3.73 → 4.16; the 871K dragon (71 MiB) primary 10.1 → 10.8, shadow 3.21 → 3.56 (two threads:
+/// 19.6 → 20.7, 5.93 → 6.98); the 3.5M dragon (LBVH, 332 MiB) primary 6.91 → 8.46, shadow
+/// 2.08 → 2.74. (Before the walks were kept field by field in arrays, interleaving cost
+/// coherent rays far more: 12.4 → 7.8 Mrays/s on the 1M sphere's primary rays.)
+const COHERENT_INTERLEAVE_MIN_BYTES: usize = 32 << 20;
+
 /// True when `rays` point in nearly the same direction (within about 25° of the first), as
-/// camera rays and shadow rays towards one light do. Those are traced one after the other:
-/// consecutive walks then follow nearly the same path, which the caches and the branch
-/// predictor reward, while interleaving would only scramble the branch history (measured on
-/// the 1M-triangle sphere, one thread: primary rays 12.4 Mrays/s one by one, 7.8 interleaved;
-/// incoherent rays 1.7 one by one, 3.0 interleaved).
+/// camera rays and shadow rays towards one light do (see [`COHERENT_INTERLEAVE_MIN_BYTES`]).
 #[inline(always)]
 fn coherent(rays: &[Ray]) -> bool {
     let d0 = rays[0].dir;
@@ -349,7 +361,9 @@ pub(crate) fn query_batch<B, const W: usize, N, Q, C>(
 {
     // One CPU check per chunk; every other `B` value derives from this one.
     let proof = B::splat(0.0);
-    if rays.len() == 1 || nodes.is_empty() || tree_bytes < INTERLEAVE_MIN_BYTES || coherent(rays) {
+    let one_by_one = tree_bytes < INTERLEAVE_MIN_BYTES
+        || (tree_bytes < COHERENT_INTERLEAVE_MIN_BYTES && coherent(rays));
+    if rays.len() == 1 || nodes.is_empty() || one_by_one {
         for (ray, hit) in rays.iter().zip(hits) {
             counters.ray_traced();
             *hit = Hit::MISS;

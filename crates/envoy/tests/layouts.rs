@@ -1,7 +1,9 @@
 //! Every node layout on every instruction set of this machine (and the forced-scalar path)
-//! against the brute-force oracle, through single-ray queries and through batches — coherent
-//! batches (walked one ray at a time) and incoherent ones (walked interleaved), with invalid
-//! rays mixed in — and through packets, which must give the batches' hits ray by ray.
+//! against the brute-force oracle, through single-ray queries and through batches of every
+//! standard ray set, with invalid rays mixed in, and through packets, which must give the
+//! batches' hits ray by ray. These scenes are small, so their batches walk one ray at a time;
+//! the interleaved walk of large trees is checked against brute force on the shared dragon
+//! (`shared_meshes.rs`).
 
 mod common;
 

@@ -562,3 +562,70 @@ wide_dispatch!(
 wide_queries!(WideTriangles, 8, 4, dispatch_w8p4, |s| &s.tree.nodes);
 wide_queries!(WideTriangles, 4, 4, dispatch_w4p4, |s| &s.tree.nodes);
 wide_queries!(QuantizedTriangles, 8, 4, dispatch_w8p4, |s| &s.nodes);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::build::{BuildOptions, build_bvh2};
+    use crate::bvh::WideNode;
+    use crate::rays::{RayKind, generate_rays};
+    use envoy_math::Aabb;
+
+    /// `rays` through `wide` by [`query_batch`], as if the tree were `tree_bytes` large, in the
+    /// portable lane types.
+    fn batch<const ANY: bool>(
+        wide: &WideTriangles<8, 4>,
+        rays: &[Ray],
+        tree_bytes: usize,
+    ) -> Vec<Hit> {
+        let mut hits = vec![Hit::MISS; rays.len()];
+        query_batch::<F32x8, 8, WideNode<8>, _, ()>(
+            &wide.tree.nodes,
+            tree_bytes,
+            rays,
+            &mut hits,
+            &mut (),
+            |ray| start_query::<F32x4, 4, ANY>(&wide.packs, ray),
+        );
+        hits
+    }
+
+    /// The interleaved walk, which only trees over 16 MiB (32 MiB for coherent rays) get,
+    /// answers every ray as the walk of one ray at a time does: the same hit, bit for bit, for
+    /// coherent and incoherent batches, with invalid rays among them and batches shorter than
+    /// the walks kept in flight.
+    #[test]
+    fn interleaved_batches_match_one_ray_at_a_time() {
+        let mesh = crate::procedural::sphere(40, 80);
+        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+            .map(|i| mesh.triangle_bounds(i))
+            .collect();
+        let bvh = build_bvh2(&boxes, &BuildOptions::default());
+        let options = CollapseOptions::for_pack_width(4);
+        let wide = WideTriangles::<8, 4>::new(&bvh, &mesh, &options).unwrap();
+        for kind in RayKind::ALL {
+            let mut rays = generate_rays(kind, &bvh.bounds(), 700, 11);
+            for i in (5..rays.len()).step_by(41) {
+                rays[i] = Ray::new(Vec3::new(0.0, 0.0, -5.0), Vec3::ZERO);
+            }
+            let total = rays.len();
+            for n in [1, 3, IN_FLIGHT, IN_FLIGHT + 1, total] {
+                let rays = &rays[..n];
+                let one_by_one = batch::<false>(&wide, rays, 0);
+                if n == total {
+                    assert!(one_by_one.iter().any(|h| h.is_hit()), "{kind:?}: no hit");
+                }
+                assert_eq!(
+                    one_by_one,
+                    batch::<false>(&wide, rays, usize::MAX),
+                    "{kind:?}, {n}"
+                );
+                assert_eq!(
+                    batch::<true>(&wide, rays, 0),
+                    batch::<true>(&wide, rays, usize::MAX),
+                    "{kind:?}, {n}, any-hit"
+                );
+            }
+        }
+    }
+}

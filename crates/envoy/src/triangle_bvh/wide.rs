@@ -286,8 +286,9 @@ const INTERLEAVE_MIN_BYTES: usize = 16 << 20;
 /// shadow 3.89 / 3.65 → 4.17 / 4.08; the 1M sphere (70 MiB) primary 10.2 → 10.6, shadow
 /// 3.73 → 4.16; the 871K dragon (71 MiB) primary 10.1 → 10.8, shadow 3.21 → 3.56 (two threads:
 /// 19.6 → 20.7, 5.93 → 6.98); the 3.5M dragon (LBVH, 332 MiB) primary 6.91 → 8.46, shadow
-/// 2.08 → 2.74. (Before the walks were kept field by field in arrays, interleaving cost
-/// coherent rays far more: 12.4 → 7.8 Mrays/s on the 1M sphere's primary rays.)
+/// 2.08 → 2.74. (When coherent rays were first kept one at a time, interleaving cost them
+/// far more: 12.4 → 7.8 Mrays/s on the 1M sphere's primary rays. The interleaved walk has been
+/// reworked since; which change turned the balance was not measured.)
 const COHERENT_INTERLEAVE_MIN_BYTES: usize = 32 << 20;
 
 /// True when `rays` point in nearly the same direction (within about 25° of the first), as

@@ -145,6 +145,8 @@ fn main() {
 struct Workload {
     sets: Vec<(RaySet, Vec<Ray>)>,
     reference: Vec<Vec<Hit>>,
+    /// The absolute tolerance on `t` for this mesh ([`report::t_floor`]).
+    t_floor: f32,
 }
 
 fn run(a: &Args) -> Result<()> {
@@ -416,6 +418,7 @@ fn workload(
         return Ok(Workload {
             sets,
             reference: Vec::new(),
+            t_floor: 0.0,
         });
     }
     for &set in &named {
@@ -467,9 +470,16 @@ fn workload(
             .collect::<Vec<_>>()
             .join(", ")
     );
+    let max_abs_coordinate = mesh
+        .positions()
+        .iter()
+        .flatten()
+        .filter(|c| c.is_finite())
+        .fold(0.0f32, |m, c| m.max(c.abs()));
     Ok(Workload {
         sets,
         reference: reference_hits,
+        t_floor: report::t_floor(max_abs_coordinate),
     })
 }
 
@@ -567,7 +577,12 @@ fn bench_mesh(
                     }
                     if last {
                         x.hits = closest[j].iter().filter(|h| h.is_hit()).count();
-                        x.agreement = Agreement::check(&work.reference[j], &closest[j], &any[j]);
+                        x.agreement = Agreement::check(
+                            &work.reference[j],
+                            &closest[j],
+                            &any[j],
+                            work.t_floor,
+                        );
                         if a.show_disagreements > 0 && t == threads[0] {
                             show_disagreements(
                                 a.show_disagreements,
@@ -576,6 +591,7 @@ fn bench_mesh(
                                 &work.reference[j],
                                 &closest[j],
                                 &any[j],
+                                work.t_floor,
                             );
                         }
                     }
@@ -623,10 +639,11 @@ fn show_disagreements(
     reference: &[Hit],
     closest: &[Hit],
     any: &[Hit],
+    t_floor: f32,
 ) {
     let bad = (0..rays.len())
         .filter(|&i| {
-            !report::same_closest(&reference[i], &closest[i])
+            !report::same_closest(&reference[i], &closest[i], t_floor)
                 || reference[i].is_hit() != any[i].is_hit()
         })
         .take(limit);

@@ -684,7 +684,7 @@ mod tests {
                     let mut any = vec![Hit::MISS; rays.len()];
                     built.intersect(&ctx.pool, rays, &mut closest);
                     built.occluded(&ctx.pool, rays, &mut any);
-                    let a = Agreement::check(reference, &closest, &any);
+                    let a = Agreement::check(reference, &closest, &any, 0.0);
                     let what = format!("{} on {name}, set {j}", peer.name());
                     assert!(a.rays > 100, "{what}: too few rays");
                     assert!(
@@ -708,7 +708,7 @@ mod tests {
                     );
                     for &i in &both {
                         if reference[i].prim == closest[i].prim
-                            && same_closest(&reference[i], &closest[i])
+                            && same_closest(&reference[i], &closest[i], 0.0)
                         {
                             // Same triangle, same t: the barycentrics match too.
                             assert!(

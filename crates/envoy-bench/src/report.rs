@@ -7,12 +7,29 @@ use std::fmt::Write as _;
 /// Relative tolerance on `t` when checking closest hits against the reference.
 pub const T_TOLERANCE: f32 = 1e-4;
 
+/// The absolute tolerance on `t`, in ulps of the scene's largest coordinate (see [`t_floor`]).
+pub const T_FLOOR_ULPS: f32 = 8.0;
+
+/// The absolute tolerance on `t` for a scene whose coordinates reach `max_abs_coordinate`:
+/// [`T_FLOOR_ULPS`] ulps of it.
+///
+/// Two kernels that round differently agree on `t` only to within a few ulps of the
+/// coordinates they subtract, whatever `t` is. So a hit a few thousandths from the ray's
+/// origin (a ray that starts next to a surface) can differ by more than [`T_TOLERANCE`]
+/// relative and still be the same hit. Seen on sponza (coordinates up to about 17): Envoy's
+/// watertight kernel against Embree's, `t` = 6.68e-5 against 6.676e-5, 9.767e-3 against
+/// 9.766e-3 — differences of 8e-8 to 5e-6, one ulp of 17 being 1.9e-6.
+pub fn t_floor(max_abs_coordinate: f32) -> f32 {
+    T_FLOOR_ULPS * f32::EPSILON * max_abs_coordinate.abs()
+}
+
 /// How one peer's hits compare with the reference's, for one ray set.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Agreement {
     /// Rays compared.
     pub rays: usize,
-    /// Closest-hit disagreements: hit versus miss, or `t` beyond [`T_TOLERANCE`] (relative).
+    /// Closest-hit disagreements: hit versus miss, or `t` beyond both [`T_TOLERANCE`]
+    /// (relative) and the scene's [`t_floor`] (absolute).
     pub closest: usize,
     /// Any-hit disagreements: occluded versus not.
     pub any: usize,
@@ -20,12 +37,13 @@ pub struct Agreement {
 
 impl Agreement {
     /// Compares closest hits `closest` and any-hit results `any` with the reference's closest
-    /// hits (a ray is occluded exactly when it has a closest hit).
-    pub fn check(reference: &[Hit], closest: &[Hit], any: &[Hit]) -> Self {
+    /// hits (a ray is occluded exactly when it has a closest hit); `t_floor` is the absolute
+    /// tolerance on `t` ([`t_floor`]).
+    pub fn check(reference: &[Hit], closest: &[Hit], any: &[Hit], t_floor: f32) -> Self {
         let closest_bad = reference
             .iter()
             .zip(closest)
-            .filter(|(r, h)| !same_closest(r, h))
+            .filter(|(r, h)| !same_closest(r, h, t_floor))
             .count();
         let any_bad = reference
             .iter()
@@ -64,11 +82,14 @@ fn fraction(rays: usize, bad: usize) -> f64 {
 }
 
 /// True when two closest-hit records agree: both miss, or both hit at the same `t` within
-/// [`T_TOLERANCE`] (a different triangle at the same `t` is a tie, not a disagreement).
-pub fn same_closest(reference: &Hit, h: &Hit) -> bool {
+/// [`T_TOLERANCE`] relative or `t_floor` absolute (a different triangle at the same `t` is a
+/// tie, not a disagreement).
+pub fn same_closest(reference: &Hit, h: &Hit, t_floor: f32) -> bool {
     match (reference.is_hit(), h.is_hit()) {
         (false, false) => true,
-        (true, true) => (reference.t - h.t).abs() <= T_TOLERANCE * reference.t.abs().max(1e-30),
+        (true, true) => {
+            (reference.t - h.t).abs() <= (T_TOLERANCE * reference.t.abs()).max(t_floor.max(1e-30))
+        }
         _ => false,
     }
 }
@@ -369,9 +390,10 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
 
         let _ = writeln!(
             s,
-            "\nAgreement with {} (closest-hit: hit/miss and t within {:e} relative; any-hit: \
-             hit/miss), worst over thread counts, with the number of disagreeing rays:\n",
-            info.reference, T_TOLERANCE
+            "\nAgreement with {} (closest-hit: hit/miss and t within {:e} relative or {} ulps of \
+             the mesh's largest coordinate absolute; any-hit: hit/miss), worst over thread counts, \
+             with the number of disagreeing rays:\n",
+            info.reference, T_TOLERANCE, T_FLOOR_ULPS
         );
         let mut head = "| peer |".to_string();
         let mut rule = "|---|".to_string();
@@ -889,10 +911,25 @@ mod tests {
         let reference = [hit(1.0), Hit::MISS, hit(2.0), hit(3.0)];
         let closest = [hit(1.00001), Hit::MISS, hit(2.1), Hit::MISS];
         let any = [hit(f32::NAN), hit(5.0), hit(0.5), hit(1.0)];
-        let a = Agreement::check(&reference, &closest, &any);
+        let a = Agreement::check(&reference, &closest, &any, 0.0);
         assert_eq!((a.rays, a.closest, a.any), (4, 2, 1));
         assert_eq!(a.closest_fraction(), 0.5);
         assert_eq!(a.worst_fraction(), 0.5);
+    }
+
+    #[test]
+    fn hits_next_to_the_origin_agree_within_the_absolute_floor() {
+        // Sponza's coordinates reach about 17; one of its rays that starts next to a surface.
+        let floor = t_floor(17.0);
+        assert!(floor > 1e-5 && floor < 2e-5, "{floor}");
+        let (reference, envoy) = (hit(6.683547e-5), hit(6.675804e-5));
+        assert!(!same_closest(&reference, &envoy, 0.0));
+        assert!(same_closest(&reference, &envoy, floor));
+        // Far from the origin the relative tolerance governs, and the floor adds nothing.
+        assert!(!same_closest(&hit(10.0), &hit(10.01), floor));
+        assert!(same_closest(&hit(10.0), &hit(10.0005), floor));
+        // A miss against a hit disagrees whatever the tolerances.
+        assert!(!same_closest(&hit(1e-6), &Hit::MISS, floor));
     }
 
     /// A build-only row of an Envoy peer.

@@ -30,6 +30,7 @@
 
 use super::WatertightRay;
 use super::triangle::{intersect_moller_trumbore, intersect_pluecker};
+use super::watertight::plane_t;
 use crate::Ray;
 #[cfg(all(
     any(target_arch = "x86", target_arch = "x86_64"),
@@ -515,9 +516,9 @@ impl PackKernel for Watertight {
     ) -> Option<PackHit> {
         // Lane-wise the operations of `WatertightRay::intersect`, in the same order.
         let (k, o, s) = (ray.perm, ray.origin_perm, ray.shear);
-        let (ax, ay, az) = sheared(&pack.v0, k, o, s);
-        let (bx, by, bz) = sheared(&pack.v1, k, o, s);
-        let (cx, cy, cz) = sheared(&pack.v2, k, o, s);
+        let (ax, ay) = sheared(&pack.v0, k, o, s);
+        let (bx, by) = sheared(&pack.v1, k, o, s);
+        let (cx, cy) = sheared(&pack.v2, k, o, s);
         let mut u = cx * by - cy * bx; // opposite v0 (weight of v0)
         let mut v = ax * cy - ay * cx; // opposite v1 (weight of v1)
         let mut w = bx * ay - by * ax; // opposite v2 (weight of v2)
@@ -549,18 +550,18 @@ impl PackKernel for Watertight {
             inside = lo.simd_ge(zero) | hi.simd_le(zero);
         }
         let det = u + v + w;
-        let t_num = u * (s.z * az) + v * (s.z * bz) + w * (s.z * cz);
         let inv_det = det.rcp();
-        let t = t_num * inv_det;
+        let [p0, p1, p2] = pack.load::<C>();
+        let t = plane_t(p0, p1, p2, ray.origin, ray.dir);
         // The scalar misses where `det` is 0 or NaN, or `t` is outside `[tmin, tmax]` or not
-        // finite. A zero or NaN `det` gives an infinite or NaN `t`, so the `t` tests cover it;
-        // `tmax = +inf` is lowered to `f32::MAX` to reject `t = +inf`.
+        // finite; `tmax = +inf` is lowered to `f32::MAX` to reject `t = +inf`.
         let tmax_finite = if tmax == f32::INFINITY {
             f32::MAX
         } else {
             tmax
         };
         let ok = inside
+            & det.abs().simd_gt(zero)
             & t.simd_ge(ray.tmin)
             & t.simd_le(s.x.splat_like(tmax_finite))
             & t.simd_gt(s.x.splat_like(f32::NEG_INFINITY));
@@ -600,12 +601,12 @@ fn sheared<C: Float<Array = [f32; N]>, const N: usize>(
     [kx, ky, kz]: [usize; 3],
     o: Vec3<C>,
     s: Vec3<C>,
-) -> (C, C, C) {
+) -> (C, C) {
     // `load_array_like`: the shear proves the lane type usable, so no CPU check per load.
     let az = s.x.load_array_like(&p[kz]) - o.z;
     let ax = s.x.load_array_like(&p[kx]) - o.x;
     let ay = s.x.load_array_like(&p[ky]) - o.y;
-    (ax - s.x * az, ay - s.y * az, az)
+    (ax - s.x * az, ay - s.y * az)
 }
 
 #[cfg(test)]

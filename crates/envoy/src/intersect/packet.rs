@@ -14,6 +14,7 @@
 
 #[cfg(test)]
 use super::triangle::{intersect_moller_trumbore, intersect_pluecker};
+use super::watertight::{plane_distance, plane_normal};
 use super::{PreparedRay, TrianglePack, WatertightRay};
 use crate::Ray;
 use envoy_math::{Aabb, Float, Mask, Vec3, gamma};
@@ -373,9 +374,9 @@ fn packet_hits<C: Float, T: Corners>(
     tri: &T,
 ) -> (C::Mask, C, C, C) {
     let s = frame.shear;
-    let (ax, ay, az) = sheared_packet(frame, tri, 0);
-    let (bx, by, bz) = sheared_packet(frame, tri, 1);
-    let (cx, cy, cz) = sheared_packet(frame, tri, 2);
+    let (ax, ay) = sheared_packet(frame, tri, 0);
+    let (bx, by) = sheared_packet(frame, tri, 1);
+    let (cx, cy) = sheared_packet(frame, tri, 2);
     let u = cx * by - cy * bx;
     let v = ax * cy - ay * cx;
     let w = bx * ay - by * ax;
@@ -387,9 +388,11 @@ fn packet_hits<C: Float, T: Corners>(
         return (inside, zero, zero, zero);
     }
     let det = u + v + w;
-    let t_num = u * (s.z * az) + v * (s.z * bz) + w * (s.z * cz);
     let inv_det = det.rcp();
-    let mut t = t_num * inv_det;
+    // The triangle's normal once, in scalar: the same bits as every lane computing it.
+    let [c0, c1, c2] = tri.corners();
+    let n = splat3(zero, plane_normal(c0, c1, c2));
+    let mut t = plane_distance(splat3(zero, c0), n, packet.origin, packet.dir);
     // `tmax = +inf` lowered to `f32::MAX` rejects `t = +inf`, as in the pack kernel.
     let inf = s.x.splat_like(f32::INFINITY);
     let tmax = C::select(
@@ -398,6 +401,7 @@ fn packet_hits<C: Float, T: Corners>(
         packet.tmax,
     );
     let mut ok = inside
+        & det.abs().simd_gt(zero)
         & t.simd_ge(packet.tmin)
         & t.simd_le(tmax)
         & t.simd_gt(s.x.splat_like(f32::NEG_INFINITY));
@@ -432,16 +436,22 @@ fn packet_hits<C: Float, T: Corners>(
 /// Plain functions, not closures, here and below: a closure LLVM declines to inline loses the
 /// caller's target features.
 #[inline(always)]
-fn sheared_packet<C: Float, T: Corners>(
-    frame: &WatertightPacket<C>,
-    tri: &T,
-    k: usize,
-) -> (C, C, C) {
+fn sheared_packet<C: Float, T: Corners>(frame: &WatertightPacket<C>, tri: &T, k: usize) -> (C, C) {
     let (s, o, [kx, ky, kz]) = (frame.shear, frame.origin_perm, frame.perm);
     let az = s.x.splat_like(tri.coord(k, kz)) - o.z;
     let ax = s.x.splat_like(tri.coord(k, kx)) - o.x;
     let ay = s.x.splat_like(tri.coord(k, ky)) - o.y;
-    (ax - s.x * az, ay - s.y * az, az)
+    (ax - s.x * az, ay - s.y * az)
+}
+
+/// `p` in every lane (`proof` proves the lane type usable, so no CPU check).
+#[inline(always)]
+fn splat3<C: Float>(proof: C, p: Vec3) -> Vec3<C> {
+    Vec3::new(
+        proof.splat_like(p.x),
+        proof.splat_like(p.y),
+        proof.splat_like(p.z),
+    )
 }
 
 /// `f32::clamp(x, 0.0, 1.0)` per lane, NaN included.

@@ -20,23 +20,67 @@
 //! such a ray, and the noise can give them all one sign). `fl(a·b) − fl(c·d)` has the sign of
 //! `fl(a·b) − fl(c·d)` exactly; only a zero is ambiguous, and then the edge function is
 //! recomputed in `f64` (the paper's fallback). Both faces are hit.
+//!
+//! **The hit distance** is not the paper's `t = (U·Az + V·Bz + W·Cz) / (U + V + W)`: that
+//! interpolates the vertices' distances with edge functions computed from coordinates
+//! relative to the ray's origin, which cancel badly for long, thin triangles. On sponza's
+//! slivers (edges 11.7 and 0.013 long, rays at 40–70° to them) it was off by 2·10⁻⁵ to
+//! 1.7·10⁻⁴, against an exact (`f64`) value that Embree's kernel matched to 10⁻⁸. So the hit
+//! is decided by the edge functions, which is what makes the test watertight, and `t` is the
+//! distance to the triangle's plane, `(v0 − o)·n / (d·n)` with `n = (v1 − v0) × (v2 − v0)`
+//! ([`plane_t`]). Its error is a few ulps of `|v0 − o| / cos θ`: on the same rays it is
+//! within 3·10⁻⁸ of the exact value.
 
 use super::TriangleHit;
 use crate::Ray;
 use envoy_math::Vec3;
 
+/// The distance along `dir` from `origin` to the plane of the triangle `v0 v1 v2`:
+/// `(v0 − o)·n / (d·n)` with `n = (v1 − v0) × (v2 − v0)` (see the module documentation). NaN or
+/// infinite for a degenerate triangle or a ray parallel to the plane. Generic over the lane
+/// type, so that the scalar, pack and packet kernels compute it with the same operations in
+/// the same order, and so get the same bits.
+#[inline(always)]
+pub(crate) fn plane_t<L: envoy_math::Lane>(
+    v0: Vec3<L>,
+    v1: Vec3<L>,
+    v2: Vec3<L>,
+    origin: Vec3<L>,
+    dir: Vec3<L>,
+) -> L {
+    plane_distance(v0, plane_normal(v0, v1, v2), origin, dir)
+}
+
+/// The unnormalised normal `(v1 − v0) × (v2 − v0)` of [`plane_t`].
+#[inline(always)]
+pub(crate) fn plane_normal<L: envoy_math::Lane>(v0: Vec3<L>, v1: Vec3<L>, v2: Vec3<L>) -> Vec3<L> {
+    (v1 - v0).cross(v2 - v0)
+}
+
+/// [`plane_t`] for the plane through `v0` with normal `n` ([`plane_normal`]): one triangle's
+/// normal serves a whole packet of rays.
+#[inline(always)]
+pub(crate) fn plane_distance<L: envoy_math::Lane>(
+    v0: Vec3<L>,
+    n: Vec3<L>,
+    origin: Vec3<L>,
+    dir: Vec3<L>,
+) -> L {
+    (v0 - origin).dot(n) / dir.dot(n)
+}
+
 /// A ray prepared for [`WatertightRay::intersect`]: axis permutation and shear constants.
 #[derive(Clone, Copy, Debug)]
 pub struct WatertightRay {
     origin: [f32; 3],
+    dir: [f32; 3],
     /// Permuted axes: `kz` is the direction's largest component.
     kx: usize,
     ky: usize,
     kz: usize,
-    /// Shear: `sx = dx/dz`, `sy = dy/dz`, `sz = 1/dz` (in permuted axes).
+    /// Shear: `sx = dx/dz`, `sy = dy/dz` (in permuted axes).
     sx: f32,
     sy: f32,
-    sz: f32,
 }
 
 impl WatertightRay {
@@ -60,18 +104,18 @@ impl WatertightRay {
         }
         Self {
             origin: ray.origin.to_array(),
+            dir,
             kx,
             ky,
             kz,
             sx: dir[kx] / dir[kz],
             sy: dir[ky] / dir[kz],
-            sz: 1.0 / dir[kz],
         }
     }
 
-    /// The vertex `p` in the ray's sheared frame: `(x, y)` across the ray, `z` along it.
+    /// The vertex `p` in the ray's sheared frame, `(x, y)` across the ray.
     #[inline(always)]
-    fn transform(&self, p: Vec3) -> [f32; 3] {
+    fn transform(&self, p: Vec3) -> [f32; 2] {
         let p = p.to_array();
         let a = [
             p[0] - self.origin[0],
@@ -79,7 +123,7 @@ impl WatertightRay {
             p[2] - self.origin[2],
         ];
         let (ax, ay, az) = (a[self.kx], a[self.ky], a[self.kz]);
-        [ax - self.sx * az, ay - self.sy * az, self.sz * az]
+        [ax - self.sx * az, ay - self.sy * az]
     }
 
     /// The hit of this ray with triangle `tri` at a `t` in `[tmin, tmax]`, if any.
@@ -89,7 +133,7 @@ impl WatertightRay {
         let a = self.transform(tri[0]);
         let b = self.transform(tri[1]);
         let c = self.transform(tri[2]);
-        let edge = |p: &[f32; 3], q: &[f32; 3]| {
+        let edge = |p: &[f32; 2], q: &[f32; 2]| {
             let e = q[0] * p[1] - q[1] * p[0];
             if e == 0.0 {
                 // Exactly zero in f32 says nothing about the sign: recompute exactly-ish.
@@ -109,7 +153,13 @@ impl WatertightRay {
             return None; // the ray lies in the triangle's plane, or the triangle is degenerate
         }
         let inv_det = 1.0 / det;
-        let t = (u * a[2] + v * b[2] + w * c[2]) * inv_det;
+        let t = plane_t(
+            tri[0],
+            tri[1],
+            tri[2],
+            Vec3::from_array(self.origin),
+            Vec3::from_array(self.dir),
+        );
         // Written so that NaN fails; an infinite `t` (overflow) fails too.
         if !(t >= tmin && t <= tmax && t.is_finite()) {
             return None;
@@ -206,6 +256,50 @@ mod tests {
             assert!(
                 tris.iter().any(|t| intersect_watertight(&r, t).is_some()),
                 "ray {r:?} slipped through the centre vertex"
+            );
+        }
+    }
+
+    #[test]
+    fn slivers_get_the_distance_to_their_plane() {
+        // Two of sponza's slivers (edges about 11.6 and 0.014 long) and rays that hit them at
+        // 40–60° from close by; the exact `t` was computed in f64. The paper's interpolated `t`
+        // was off by 7.1e-5 and 1.7e-4 here.
+        let cases = [
+            (
+                [
+                    [-11.66476, 3.2705097, 5.8383107],
+                    [-11.67276, 3.27851, 5.8483105],
+                    [0.007240057, 3.2785103, 5.8483105],
+                ],
+                (
+                    [-7.479144, 3.266766, 5.8508964],
+                    [0.6678556, 0.48415074, -0.5653025],
+                ),
+                0.014750744_f64,
+            ),
+            (
+                [
+                    [11.614691, 3.2059603, 5.758311],
+                    [11.61124, 3.2025099, 5.745311],
+                    [0.007240057, 3.2025104, 5.745311],
+                ],
+                (
+                    [2.7597122, 2.7731395, 5.4070206],
+                    [0.6380484, 0.6046031, 0.47681165],
+                ),
+                0.710351105_f64,
+            ),
+        ];
+        for (tri, (o, d), exact) in cases {
+            let tri = tri.map(Vec3::from_array);
+            let ray = Ray::new(Vec3::from_array(o), Vec3::from_array(d));
+            let hit = intersect_watertight(&ray, &tri).expect("the sliver is hit");
+            let err = (hit.t as f64 - exact).abs();
+            assert!(
+                err <= 4.0 * f32::EPSILON as f64 * exact,
+                "t {} vs {exact}",
+                hit.t
             );
         }
     }

@@ -550,7 +550,6 @@ impl PackKernel for Watertight {
             inside = lo.simd_ge(zero) | hi.simd_le(zero);
         }
         let det = u + v + w;
-        let inv_det = det.rcp();
         let [p0, p1, p2] = pack.load::<C>();
         let t = plane_t(p0, p1, p2, ray.origin, ray.dir);
         // The scalar misses where `det` is 0 or NaN, or `t` is outside `[tmin, tmax]` or not
@@ -569,7 +568,9 @@ impl PackKernel for Watertight {
             return None;
         }
         let lane = nearest(ok, t);
-        let inv = inv_det.extract(lane);
+        // Only the winning lane's barycentrics are needed: one scalar division (the same bits
+        // as dividing every lane), not a vector one per test.
+        let inv = 1.0 / det.extract(lane);
         Some(PackHit {
             t: t.extract(lane),
             u: (v.extract(lane) * inv).clamp(0.0, 1.0),

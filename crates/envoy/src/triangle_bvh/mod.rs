@@ -29,8 +29,11 @@ const RAYS_PER_TASK: usize = 256;
 /// a triangle may be stored in several leaves; it is still reported by its own index.
 ///
 /// For a scene that changes every frame, [`TriangleBvh::rebuild`] builds again reusing the
-/// builder's working buffers, the binary tree and (for [`Layout::Bvh2`]) the triangle copy; the
-/// wide layouts' nodes and packs are allocated afresh.
+/// builder's working buffers, the binary tree, and the previous layout's memory: the triangle
+/// copy of [`Layout::Bvh2`], or the nodes and packs of [`Layout::Bvh4`] and [`Layout::Bvh8`]
+/// (the compressed [`Layout::Bvh8q`] is made afresh). Those working buffers (about 100 bytes
+/// per triangle) stay allocated between builds; [`TriangleBvh::release_build_memory`] frees
+/// them.
 #[derive(Debug)]
 pub struct TriangleBvh {
     bvh: Bvh2,

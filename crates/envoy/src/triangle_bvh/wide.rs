@@ -264,9 +264,16 @@ impl<L: Float<Array = [f32; P]>, const P: usize, const ANY: bool> LeafQuery
 }
 
 /// Rays a batch keeps in flight: while one waits for its next node to arrive from memory, the
-/// others are worked on. Eight in-flight walks cover a DRAM miss with the work of the others
-/// and still fit their hot stack tops and rays in L1.
-const IN_FLIGHT: usize = 8;
+/// others are worked on. Their hot stack tops and rays still fit in L1.
+///
+/// Measured on a 2-core Zen 5 EPYC (binned BVH8, 3·10^5 rays per set, closest-hit, one thread,
+/// two alternating runs), 8 → 16 in flight: 1M sphere incoherent 5.11–5.24 → 5.48–5.77 Mrays/s,
+/// centre 4.73–5.00 → 5.62–5.76, shadow 5.66–5.83 → 5.98–6.13, bounce 6.51–6.84 → 6.97–7.20;
+/// dragon incoherent 6.23–6.38 → 6.61–6.72, shadow 4.82–4.84 → 5.24–5.29, bounce 4.21–4.24 →
+/// 4.47–4.52; primary rays and the dragon's centre rays within ±2%. With two threads, the same
+/// gains or none. 24 and 32 were 1–4% slower than 16. On the Zen 3 machine before it, 12 and
+/// 16 were within the noise of 8 (−3 to +7%).
+const IN_FLIGHT: usize = 16;
 
 /// Trees smaller than this are walked one ray at a time whatever the rays: they stay in the
 /// last-level cache, where a miss costs too little for interleaving to repay its overhead

@@ -239,7 +239,10 @@ fn run(a: &Args) -> Result<()> {
     }
     info.notes.extend(peers::crate_notes(&peers));
     info.notes.push(
-        "Envoy memory = nodes + primitive indices + leaf-ordered triangle copy. SAH cost uses \
+        "Envoy memory = nodes + primitive indices + leaf-ordered triangle copy (what queries \
+         read); held = everything the structure keeps: also the binary tree a wide layout was \
+         collapsed from, the wide leaves' ids and the builder's working buffers kept for \
+         `rebuild` (Embree's held = its memory, its whole net allocation). SAH cost uses \
          Envoy's formula (C_trav = C_isect = 1); Embree's tree is not visible (n/a)."
             .to_string(),
     );
@@ -599,6 +602,7 @@ fn bench_mesh(
                 if last {
                     row.sah_cost = built.sah_cost();
                     row.memory_bytes = built.memory_bytes();
+                    row.held_bytes = built.held_bytes();
                     if !a.no_counters && !counters.contains_key(&peer) {
                         let c: Option<Vec<_>> = work
                             .sets

@@ -615,6 +615,18 @@ impl<'a> Built<'a> {
         }
     }
 
+    /// Bytes of everything the structure keeps: Envoy's [`TriangleBvh::held_bytes`] (the
+    /// binary tree and the builder's working buffers besides what queries read); Embree's net
+    /// allocation (which is all of it); not known for the other crates.
+    pub fn held_bytes(&self) -> Option<usize> {
+        match self {
+            Built::Envoy(bvh) | Built::EnvoyPackets(bvh) => Some(bvh.held_bytes()),
+            #[cfg(feature = "embree")]
+            Built::Embree { scene, .. } => Some(scene.memory_bytes()),
+            Built::Rust(_) => None,
+        }
+    }
+
     /// Bytes the structure holds: Envoy's node, index and leaf-ordered triangle arrays;
     /// Embree's net allocation for the scene (nodes and its own triangle copy); for the other
     /// crates, their node, index and triangle arrays.

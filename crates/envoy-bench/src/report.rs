@@ -198,6 +198,10 @@ pub struct Row {
     pub sah_cost: Option<f64>,
     /// Bytes held by the structure, where known.
     pub memory_bytes: Option<usize>,
+    /// Bytes of everything the structure keeps, where known: for Envoy,
+    /// `TriangleBvh::held_bytes` (the binary tree and the working buffers too); for Embree, its
+    /// net allocation (the same as `memory_bytes`).
+    pub held_bytes: Option<usize>,
     /// Per ray set.
     pub sets: Vec<SetResult>,
     /// For an Envoy peer, its builder and layout.
@@ -317,8 +321,9 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
             "Build, and trace in Mrays/s as closest-hit / any-hit per ray set:\n"
         );
         let mut head =
-            "| peer | threads | build ms | Mprims/s | SAH cost | memory MiB |".to_string();
-        let mut rule = "|---|---:|---:|---:|---:|---:|".to_string();
+            "| peer | threads | build ms | Mprims/s | SAH cost | memory MiB | held MiB |"
+                .to_string();
+        let mut rule = "|---|---:|---:|---:|---:|---:|---:|".to_string();
         for (set, n) in &sets {
             let _ = write!(head, " {set} ({n}) |");
             rule.push_str("---:|");
@@ -327,13 +332,14 @@ pub fn markdown(info: &RunInfo, rows: &[Row]) -> String {
         for r in &rows {
             let _ = write!(
                 s,
-                "| {} | {} | {:.1} | {:.2} | {} | {} |",
+                "| {} | {} | {:.1} | {:.2} | {} | {} | {} |",
                 r.peer,
                 r.threads,
                 r.build_ms(),
                 r.mprims_per_s(),
                 fmt_opt(r.sah_cost, |c| format!("{c:.2}")),
                 fmt_opt(r.memory_bytes, mib),
+                fmt_opt(r.held_bytes, mib),
             );
             for x in &r.sets {
                 let _ = write!(s, " {:.2} / {:.2} |", x.closest_mrays(), x.any_mrays());
@@ -512,14 +518,15 @@ pub fn csv(rows: &[Row]) -> String {
          closest_ms,closest_mrays_per_s,any_ms,any_mrays_per_s,hits,closest_nodes_per_ray,\
          closest_tris_per_ray,any_nodes_per_ray,any_tris_per_ray,closest_disagreements,\
          any_disagreements,closest_agreement,any_agreement,build_ms_reps,closest_ms_reps,\
-         any_ms_reps\n",
+         any_ms_reps,held_bytes\n",
     );
     let opt = |v: Option<f64>| v.map_or_else(String::new, |v| format!("{v:.4}"));
     for r in rows {
+        let held = r.held_bytes.map_or_else(String::new, |b| b.to_string());
         if r.sets.is_empty() {
             let _ = writeln!(
                 s,
-                "{},{},{},{},{:.3},{:.4},{},{},,,,,,,,,,,,,,,,{},,",
+                "{},{},{},{},{:.3},{:.4},{},{},,,,,,,,,,,,,,,,{},,,{}",
                 r.mesh,
                 r.triangles,
                 r.peer,
@@ -529,12 +536,13 @@ pub fn csv(rows: &[Row]) -> String {
                 opt(r.sah_cost),
                 r.memory_bytes.map_or_else(String::new, |b| b.to_string()),
                 list(&r.build_ms),
+                held,
             );
         }
         for x in &r.sets {
             let _ = writeln!(
                 s,
-                "{},{},{},{},{:.3},{:.4},{},{},{},{},{:.3},{:.4},{:.3},{:.4},{},{},{},{},{},{},{},{:.6},{:.6},{},{},{}",
+                "{},{},{},{},{:.3},{:.4},{},{},{},{},{:.3},{:.4},{:.3},{:.4},{},{},{},{},{},{},{},{:.6},{:.6},{},{},{},{}",
                 r.mesh,
                 r.triangles,
                 r.peer,
@@ -561,6 +569,7 @@ pub fn csv(rows: &[Row]) -> String {
                 list(&r.build_ms),
                 list(&x.closest_ms),
                 list(&x.any_ms),
+                held,
             );
         }
     }
@@ -994,7 +1003,7 @@ mod tests {
         let lines: Vec<&str> = main.lines().collect();
         assert_eq!(lines.len(), 1 + rows.len());
         for l in &lines {
-            assert_eq!(l.split(',').count(), 26, "{l}");
+            assert_eq!(l.split(',').count(), 27, "{l}");
         }
     }
 

@@ -10,6 +10,11 @@
 //! first touch, so the advice is given on a fresh, untouched allocation, before it is filled.
 //! Elsewhere, or where the kernel declines, the arrays are ordinary memory.
 
+/// Bytes of memory `v` holds (its capacity), for [`crate::TriangleBvh::held_bytes`].
+pub(crate) fn capacity_bytes<T>(v: &Vec<T>) -> usize {
+    v.capacity() * size_of::<T>()
+}
+
 /// Bytes below which advice is not worth a system call (one huge page).
 const HUGE_PAGE: usize = 2 << 20;
 

@@ -104,6 +104,13 @@ pub(crate) struct BinnedScratch {
     prims: Vec<SimdBox>,
 }
 
+impl BinnedScratch {
+    /// Bytes these buffers hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        crate::memory::capacity_bytes(&self.prims)
+    }
+}
+
 /// Builds into `out` over primitives `ids` (valid boxes only; options clamped). `ids` is
 /// reordered into leaf order and swapped into `out.prim_indices`.
 pub(crate) fn build_into(

@@ -287,6 +287,23 @@ pub(crate) struct LbvhScratch {
     top_down: top_down::TopDownScratch,
 }
 
+impl LbvhScratch {
+    /// Bytes these buffers hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        use crate::memory::capacity_bytes;
+        capacity_bytes(&self.keys30)
+            + capacity_bytes(&self.keys30_tmp)
+            + capacity_bytes(&self.keys63)
+            + capacity_bytes(&self.keys63_tmp)
+            + capacity_bytes(&self.splits)
+            + capacity_bytes(&self.flags)
+            + capacity_bytes(&self.pairs)
+            + capacity_bytes(&self.live)
+            + capacity_bytes(&self.rank)
+            + self.top_down.held_bytes()
+    }
+}
+
 /// Set in a split's packed range when the node is its parent's left child.
 const LEFT_CHILD: u64 = 1 << 63;
 

@@ -38,6 +38,13 @@ pub(crate) struct CollapseScratch {
     size: Vec<AtomicU32>,
 }
 
+impl CollapseScratch {
+    /// Bytes these buffers hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        crate::memory::capacity_bytes(&self.count) + crate::memory::capacity_bytes(&self.size)
+    }
+}
+
 /// Writes `src` (a valid, non-empty tree no deeper than [`super::MAX_TREE_DEPTH`]) into `out`
 /// with SAH leaf collapse (see the module documentation). `options` are clamped.
 pub(crate) fn collapse_into(

@@ -214,6 +214,18 @@ pub struct BuildScratch {
     trbvh: trbvh::TrbvhScratch,
 }
 
+impl BuildScratch {
+    /// Bytes these buffers hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        use crate::memory::capacity_bytes;
+        capacity_bytes(&self.boxes)
+            + capacity_bytes(&self.ids)
+            + self.lbvh.held_bytes()
+            + self.binned.held_bytes()
+            + self.trbvh.held_bytes()
+    }
+}
+
 impl std::fmt::Debug for BuildScratch {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("BuildScratch")

@@ -147,6 +147,16 @@ pub(crate) struct TrbvhScratch {
     collapse: super::leaf_collapse::CollapseScratch,
 }
 
+impl TrbvhScratch {
+    /// Bytes these buffers hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        self.input.held_bytes()
+            + self.cur.held_bytes()
+            + crate::memory::capacity_bytes(&self.aux)
+            + self.collapse.held_bytes()
+    }
+}
+
 struct Pass {
     c_trav: f32,
     c_isect: f32,

@@ -35,6 +35,12 @@ pub struct Bvh2 {
 }
 
 impl Bvh2 {
+    /// Bytes its two arrays hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        crate::memory::capacity_bytes(&self.nodes)
+            + crate::memory::capacity_bytes(&self.prim_indices)
+    }
+
     /// The tree with no nodes; every query on it misses.
     pub fn empty() -> Self {
         Self::default()

@@ -208,6 +208,27 @@ impl TriangleBvh {
         c
     }
 
+    /// Bytes of every array this value keeps, where [`BvhStats::memory_bytes`] (from
+    /// [`TriangleBvh::stats`]) counts only what queries read. This adds the binary tree that a
+    /// wide layout was collapsed from, the wide leaves' primitive ids, and the builder's working
+    /// buffers kept for [`TriangleBvh::rebuild`] (their capacities; see
+    /// [`TriangleBvh::release_build_memory`]). Arrays are counted by length, the working
+    /// buffers by capacity, so room reserved but never written (only address space) is left
+    /// out. A tree over clusters counts its traced form only.
+    pub fn held_bytes(&self) -> usize {
+        let tree = std::mem::size_of_val(self.bvh.nodes.as_slice())
+            + std::mem::size_of_val(self.bvh.prim_indices.as_slice());
+        let layout = self.stats().memory_bytes;
+        let extra = match &self.storage {
+            // The binary layout's figure already holds the tree.
+            Storage::Bvh2 { .. } => 0,
+            Storage::Bvh4(w) => tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()),
+            Storage::Bvh8(w) => tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()),
+            Storage::Bvh8q(_) | Storage::Clustered(_) => tree,
+        };
+        layout + extra + self.scratch.held_bytes()
+    }
+
     /// Frees the builder's working buffers (about 100 bytes per triangle) that are kept for
     /// [`TriangleBvh::rebuild`]; the tree stays usable.
     pub fn release_build_memory(&mut self) {
@@ -603,6 +624,32 @@ mod tests {
             assert!(bvh.intersect(&r).is_none());
             let copy = bvh.clone();
             assert!(copy.bvh().is_empty());
+        }
+    }
+
+    #[test]
+    fn held_bytes_count_the_tree_and_the_working_buffers() {
+        let mesh = sphere(40, 80);
+        let n = mesh.triangle_count();
+        for layout in [Layout::Bvh2, Layout::Bvh8, Layout::Bvh8q] {
+            for builder in Builder::ALL.iter().copied() {
+                let opts = BuildOptions {
+                    layout,
+                    ..BuildOptions::with_builder(builder)
+                };
+                let mut bvh = TriangleBvh::build(&mesh, &opts);
+                let read = bvh.stats().memory_bytes;
+                let held = bvh.held_bytes();
+                // At least what queries read, plus (for wide layouts) the binary tree; and
+                // every builder keeps at least the triangle boxes (24 bytes each).
+                let tree = bvh.bvh.nodes.len() * std::mem::size_of::<crate::bvh::Bvh2Node>();
+                let tree_extra = if layout == Layout::Bvh2 { 0 } else { tree };
+                assert!(held >= read + tree_extra + 24 * n, "{builder} {layout:?}");
+                bvh.release_build_memory();
+                let released = bvh.held_bytes();
+                assert!(released >= read + tree_extra, "{builder} {layout:?}");
+                assert!(held - released >= 24 * n, "{builder} {layout:?}");
+            }
         }
     }
 }

@@ -35,6 +35,17 @@ pub(crate) struct TopDownScratch {
     parts: Vec<Vec<Bvh2Node>>,
 }
 
+impl TopDownScratch {
+    /// Bytes these buffers hold (their capacities).
+    pub(crate) fn held_bytes(&self) -> usize {
+        self.parts
+            .iter()
+            .map(crate::memory::capacity_bytes)
+            .sum::<usize>()
+            + crate::memory::capacity_bytes(&self.parts)
+    }
+}
+
 /// Costs and limits of the collapse decision.
 struct Collapse {
     max_leaf: u32,

@@ -31,9 +31,8 @@ const RAYS_PER_TASK: usize = 256;
 /// For a scene that changes every frame, [`TriangleBvh::rebuild`] builds again reusing the
 /// builder's working buffers, the binary tree, and the previous layout's memory: the triangle
 /// copy of [`Layout::Bvh2`], or the nodes and packs of [`Layout::Bvh4`] and [`Layout::Bvh8`]
-/// (the compressed [`Layout::Bvh8q`] is made afresh). Those working buffers (about 100 bytes
-/// per triangle) stay allocated between builds; [`TriangleBvh::release_build_memory`] frees
-/// them.
+/// (the compressed [`Layout::Bvh8q`] is made afresh). Those working buffers stay allocated
+/// between builds; [`TriangleBvh::release_build_memory`] frees them.
 #[derive(Debug)]
 pub struct TriangleBvh {
     bvh: Bvh2,
@@ -229,8 +228,9 @@ impl TriangleBvh {
         layout + extra + self.scratch.held_bytes()
     }
 
-    /// Frees the builder's working buffers (about 100 bytes per triangle) that are kept for
-    /// [`TriangleBvh::rebuild`]; the tree stays usable.
+    /// Frees the builder's working buffers that are kept for [`TriangleBvh::rebuild`]; the tree
+    /// stays usable. On the 1M-triangle sphere they are 53 MiB for the binned builder, and
+    /// 69 MiB for the LBVH built on two threads (see [`TriangleBvh::held_bytes`]).
     pub fn release_build_memory(&mut self) {
         self.scratch = BuildScratch::default();
     }

@@ -242,7 +242,9 @@ impl PreparedRay {
         self.origin_perm
     }
 
-    /// The watertight shear `[sx, sy, sz] = [d[kx]/d[kz], d[ky]/d[kz], 1/d[kz]]`.
+    /// The watertight shear `[sx, sy, sz] = [d[kx]/d[kz], d[ky]/d[kz], 1/d[kz]]`. The kernels
+    /// read only `sx` and `sy`: since `t` is taken from the triangle's plane, `sz` is kept for
+    /// callers of this accessor alone.
     #[inline(always)]
     pub fn shear(&self) -> [f32; 3] {
         self.shear
@@ -350,8 +352,10 @@ pub struct MollerTrumbore;
 /// `v*[kz]` (a choice of rows, no gather) and broadcasts the shear. Per pack then: 9
 /// subtractions (vertex − origin), 6 multiply-subtracts for the shear, three 2D cross products
 /// for the edge functions `u, v, w`, a min/max sign test, and — only when some lane is inside
-/// — the determinant, `t` and one division. No FMA, no approximate reciprocal, the scalar
-/// kernel's association order throughout.
+/// — the determinant and `t`, the distance to each triangle's plane, `(v0 − o)·n / (d·n)`
+/// (two edges, their cross product, two dot products and one division), then one scalar
+/// division for the winning lane's barycentrics. No FMA, no approximate reciprocal, the
+/// scalar kernel's association order throughout.
 ///
 /// The scalar kernel recomputes an edge function in `f64` where its `f32` value is exactly
 /// `±0.0`. Here that is the rare path: when a lane that passed the sign test has a zero edge

@@ -215,9 +215,8 @@ impl TriangleBvh {
     /// buffers by capacity, so room reserved but never written (only address space) is left
     /// out. A tree over clusters counts its traced form only.
     pub fn held_bytes(&self) -> usize {
-        let tree = std::mem::size_of_val(self.bvh.nodes.as_slice())
-            + std::mem::size_of_val(self.bvh.prim_indices.as_slice());
-        let layout = self.stats().memory_bytes;
+        let tree = self.tree_bytes();
+        let layout = self.layout_bytes();
         let extra = match &self.storage {
             // The binary layout's figure already holds the tree.
             Storage::Bvh2 { .. } => 0,
@@ -314,10 +313,24 @@ impl TriangleBvh {
     /// layout its nodes, index array and triangle copy (and for the stackless kernel its path
     /// index); for a wide layout its nodes and packs.
     pub fn stats(&self) -> BvhStats {
-        let mut s = self.bvh.stats();
-        s.memory_bytes = match &self.storage {
+        BvhStats {
+            memory_bytes: self.layout_bytes(),
+            ..self.bvh.stats()
+        }
+    }
+
+    /// Bytes of the binary tree's node and index arrays.
+    fn tree_bytes(&self) -> usize {
+        std::mem::size_of_val(self.bvh.nodes.as_slice())
+            + std::mem::size_of_val(self.bvh.prim_indices.as_slice())
+    }
+
+    /// [`BvhStats::memory_bytes`] of [`TriangleBvh::stats`], without the walk over the tree
+    /// that the rest of the statistics need.
+    fn layout_bytes(&self) -> usize {
+        match &self.storage {
             Storage::Bvh2 { tris, stackless } => {
-                s.memory_bytes
+                self.tree_bytes()
                     + std::mem::size_of_val(tris.as_slice())
                     + stackless.as_ref().map_or(0, PathIndex::memory_bytes)
             }
@@ -325,8 +338,7 @@ impl TriangleBvh {
             Storage::Bvh8(w) => w.memory_bytes(),
             Storage::Bvh8q(w) => w.memory_bytes(),
             Storage::Clustered(c) => c.memory_bytes(),
-        };
-        s
+        }
     }
 
     /// The closest hit along `ray` within `[tmin, tmax]`, or `None`.

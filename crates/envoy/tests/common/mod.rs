@@ -218,16 +218,22 @@ pub fn check_ray_with(
     }
     if let Some(a) = any {
         check_real_hit(mesh, ray, &a, "any-hit")?;
-        // Excused as in `compare_closest`: a kernel hit outside its triangle's box may be
-        // culled by the closest-hit walk's box tests, behind a hit that the walk does reach.
         if let Some(g) = got
             && a.t < g.t
             && !t_close(a.t, g.t)
-            && t_in_triangle_box(ray, &mesh.triangle(a.prim as usize), a.t)
         {
-            return Err(format!(
-                "any-hit {a:?} closer than closest {g:?}; ray {ray:?}"
-            ));
+            // Excused as in `compare_closest` (and counted with it): a kernel hit outside its
+            // triangle's box may be culled by the closest-hit walk's box tests, behind a hit
+            // that the walk does reach.
+            if t_in_triangle_box(ray, &mesh.triangle(a.prim as usize), a.t) {
+                return Err(format!(
+                    "any-hit {a:?} closer than closest {g:?}; ray {ray:?}"
+                ));
+            }
+            OUTSIDE_BOX_EXCUSED.fetch_add(1, Ordering::Relaxed);
+            if std::env::var_os("ENVOY_TEST_VERBOSE").is_some() {
+                eprintln!("excused: any-hit {a:?} outside its box, closest {g:?}; ray {ray:?}");
+            }
         }
     }
     if let Some(g) = got {

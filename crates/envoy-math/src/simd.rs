@@ -28,6 +28,7 @@
 
 use crate::Lane;
 use core::fmt::Debug;
+use core::mem::MaybeUninit;
 use core::ops::{BitAnd, BitOr, BitXor, Not};
 
 /// A lane mask: the result of comparing two [`Float`]s, one boolean per lane.
@@ -190,6 +191,80 @@ pub trait Float: Lane + Debug + PartialEq {
     fn reduce_min(self) -> f32;
     /// The largest lane, ignoring NaN lanes (`-inf` when all are NaN).
     fn reduce_max(self) -> f32;
+
+    /// True where [`Float::sort_to_stack_like`] is a sorting network in registers, with no
+    /// branch on the lanes' values; false where it is the trait's loop (which branches on
+    /// them). A traversal picks its branch-free step only where this is true.
+    const SORTS_IN_REGISTERS: bool = false;
+
+    /// Pushes the lanes set in `mask` onto a traversal stack in order of value: for the
+    /// `n` lanes set (returned), `payload[lane]` and the lane's value go to `refs[i]` and
+    /// `dists[i]`, `i < n`, with the smallest value at `n − 1`, the top (the largest there
+    /// with `largest_on_top`). `self` is evidence of the ISA as in
+    /// [`Float::load_array_like`].
+    ///
+    /// Lanes are ordered by their [`stack_key`]: the value's bits with the low
+    /// `log2(WIDTH)` replaced by the lane index, compared as unsigned integers. So
+    /// non-negative values are ordered by size up to a few ulps (near-equal ones by lane),
+    /// and negative ones come after them: an order for visiting, never a test, since the
+    /// distance written beside each entry is the lane's exact value. Every implementation
+    /// gives the same order.
+    ///
+    /// May write all `WIDTH` entries of `refs` and `dists` (those from `n` on are
+    /// meaningless). Panics when `payload`, `refs` or `dists` is shorter than `WIDTH`.
+    #[inline(always)]
+    fn sort_to_stack_like(
+        self,
+        mask: u64,
+        payload: &[u32],
+        refs: &mut [MaybeUninit<u32>],
+        dists: &mut [MaybeUninit<f32>],
+        largest_on_top: bool,
+    ) -> usize {
+        let w = Self::WIDTH;
+        assert!(
+            payload.len() >= w && refs.len() >= w && dists.len() >= w,
+            "sort_to_stack_like needs {w} entries"
+        );
+        let values = self.to_array();
+        let values = values.as_ref();
+        // Insertion sort of the set lanes' keys, largest first, so that the smallest key
+        // ends on top.
+        let mut order = [(0u32, 0usize); 64];
+        let mut n = 0;
+        let mut bits = mask & (u64::MAX >> (64 - w));
+        while bits != 0 {
+            let lane = bits.trailing_zeros() as usize;
+            bits &= bits - 1;
+            let key = stack_key(values[lane], lane, w, largest_on_top);
+            let mut j = n;
+            while j > 0 && order[j - 1].0 < key {
+                order[j] = order[j - 1];
+                j -= 1;
+            }
+            order[j] = (key, lane);
+            n += 1;
+        }
+        for (i, &(_, lane)) in order[..n].iter().enumerate() {
+            refs[i].write(payload[lane]);
+            dists[i].write(values[lane]);
+        }
+        n
+    }
+}
+
+/// The ordering key of lane `lane` (of `width`) holding `value` in
+/// [`Float::sort_to_stack_like`]: `value`'s bits (inverted with `largest_on_top`) with the
+/// low `log2(width)` bits replaced by the lane index. Distinct lanes have distinct keys.
+#[inline(always)]
+pub fn stack_key(value: f32, lane: usize, width: usize, largest_on_top: bool) -> u32 {
+    let low = (width.next_power_of_two() - 1) as u32;
+    let bits = if largest_on_top {
+        !value.to_bits()
+    } else {
+        value.to_bits()
+    };
+    (bits & !low) | lane as u32
 }
 
 /// [`Float::transpose_rows_like`] value by value: the trait's default, and the native types'

@@ -27,6 +27,7 @@ use core::arch::x86::*;
 #[cfg(target_arch = "x86_64")]
 use core::arch::x86_64::*;
 use core::fmt;
+use core::mem::MaybeUninit;
 use core::ops::{Add, BitAnd, BitOr, BitXor, Div, Mul, Neg, Not, Sub};
 use core::sync::atomic::{AtomicBool, Ordering};
 
@@ -579,6 +580,77 @@ macro_rules! cmp256 {
 }
 
 impl Float for F32x8Avx {
+    const SORTS_IN_REGISTERS: bool = true;
+
+    /// A bitonic sorting network on the eight keys in one register (six layers of shuffle,
+    /// unsigned min, max and blend), then the payload and values permuted into stack order and
+    /// stored whole: no branch on the lanes' values.
+    #[inline(always)]
+    fn sort_to_stack_like(
+        self,
+        mask: u64,
+        payload: &[u32],
+        refs: &mut [MaybeUninit<u32>],
+        dists: &mut [MaybeUninit<f32>],
+        largest_on_top: bool,
+    ) -> usize {
+        assert!(
+            payload.len() >= 8 && refs.len() >= 8 && dists.len() >= 8,
+            "sort_to_stack_like needs 8 entries"
+        );
+        // SAFETY: `self` exists, so AVX2 was checked (the type's SAFETY note); the three
+        // slices hold at least 8 `u32` / `f32` (asserted), which the unaligned loads and
+        // stores read and write, and `MaybeUninit` may be written with any bits.
+        unsafe {
+            let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let seven = _mm256_set1_epi32(7);
+            let ones = _mm256_set1_epi32(-1);
+            let set = _mm256_castps_si256(M32x8Avx::from_bitmask_checked(mask).0);
+            let mut bits = _mm256_castps_si256(self.0);
+            if largest_on_top {
+                bits = _mm256_xor_si256(bits, ones);
+            }
+            // `stack_key` in set lanes; all ones (after every key) in the others. A set lane
+            // whose key is also all ones is lane 7, so the first `n` sorted keys still name
+            // each set lane once.
+            let keys = _mm256_or_si256(_mm256_andnot_si256(seven, bits), lane);
+            let mut v = _mm256_or_si256(keys, _mm256_andnot_si256(set, ones));
+            // One compare-exchange layer: lane i against lane `i ^ j` (the shuffle), keeping
+            // the max where the blend's bit is set. The six layers are those of a bitonic
+            // sort of 8, ascending.
+            macro_rules! layer {
+                ($partner:expr, $take_max:literal) => {{
+                    let p = $partner;
+                    v = _mm256_blend_epi32::<$take_max>(
+                        _mm256_min_epu32(v, p),
+                        _mm256_max_epu32(v, p),
+                    );
+                }};
+            }
+            layer!(_mm256_shuffle_epi32::<0xB1>(v), 0x66); // i ^ 1, runs of 2
+            layer!(_mm256_shuffle_epi32::<0x4E>(v), 0x3C); // i ^ 2, runs of 4
+            layer!(_mm256_shuffle_epi32::<0xB1>(v), 0x5A); // i ^ 1, runs of 4
+            layer!(_mm256_permute4x64_epi64::<0x4E>(v), 0xF0); // i ^ 4, all 8
+            layer!(_mm256_shuffle_epi32::<0x4E>(v), 0xCC); // i ^ 2
+            layer!(_mm256_shuffle_epi32::<0xB1>(v), 0xAA); // i ^ 1
+            let order = _mm256_and_si256(v, seven);
+            let n = (mask & 0xFF).count_ones() as i32;
+            // Stack slot j takes the lane of rank n − 1 − j, so the smallest key is on top.
+            let rank = _mm256_and_si256(_mm256_sub_epi32(_mm256_set1_epi32(n - 1), lane), seven);
+            let stacked = _mm256_permutevar8x32_epi32(order, rank);
+            let payload = _mm256_loadu_si256(payload.as_ptr().cast());
+            _mm256_storeu_si256(
+                refs.as_mut_ptr().cast(),
+                _mm256_permutevar8x32_epi32(payload, stacked),
+            );
+            _mm256_storeu_ps(
+                dists.as_mut_ptr().cast(),
+                _mm256_permutevar8x32_ps(self.0, stacked),
+            );
+            n as usize
+        }
+    }
+
     #[inline(always)]
     fn mask_from_bitmask_like(self, bits: u64) -> M32x8Avx {
         // `self` exists, so AVX2 was checked (the type's SAFETY note).
@@ -1293,6 +1365,41 @@ mod tests {
         fn avx_matches_portable(a in prop::array::uniform8(lane()), b in prop::array::uniform8(lane()), c in prop::array::uniform8(lane())) {
             if Isa::Avx2.is_available() {
                 same::<F32x8, F32x8Avx>(a, b, c);
+            }
+        }
+
+        /// The AVX sorting network pushes the same entries in the same order as the trait's
+        /// loop, which orders the set lanes by `stack_key` (smallest on top), each once.
+        #[test]
+        fn avx_stack_sort_matches_portable(
+            a in prop::array::uniform8(prop_oneof![3 => lane(), 1 => (0u32..4).prop_map(|i| i as f32 * 0.25)]),
+            mask in 0u64..512,
+            largest_on_top: bool,
+        ) {
+            let payload: [u32; 8] = core::array::from_fn(|i| 100 + i as u32);
+            let sort = |v: &dyn Fn(&mut [MaybeUninit<u32>], &mut [MaybeUninit<f32>]) -> usize| {
+                let mut refs = [MaybeUninit::new(0u32); 8];
+                let mut dists = [MaybeUninit::new(0f32); 8];
+                let n = v(&mut refs, &mut dists);
+                // SAFETY: initialised above.
+                let refs: Vec<u32> = refs[..n].iter().map(|r| unsafe { r.assume_init() }).collect();
+                let dists: Vec<u32> = dists[..n].iter().map(|d| unsafe { d.assume_init() }.to_bits()).collect();
+                (refs, dists)
+            };
+            let want = sort(&|r, d| F32x8::from_array(a).sort_to_stack_like(mask, &payload, r, d, largest_on_top));
+            prop_assert_eq!(want.0.len(), (mask & 0xFF).count_ones() as usize);
+            let keys: Vec<u32> = want.0.iter().map(|&p| {
+                let lane = (p - 100) as usize;
+                prop_assert!(mask >> lane & 1 == 1);
+                Ok(crate::simd::stack_key(a[lane], lane, 8, largest_on_top))
+            }).collect::<Result<_, _>>()?;
+            prop_assert!(keys.windows(2).all(|k| k[0] > k[1]), "{:?}", keys);
+            for (&p, &d) in want.0.iter().zip(&want.1) {
+                prop_assert_eq!(d, a[(p - 100) as usize].to_bits());
+            }
+            if Isa::Avx2.is_available() {
+                let got = sort(&|r, d| F32x8Avx::from_array(a).sort_to_stack_like(mask, &payload, r, d, largest_on_top));
+                prop_assert_eq!(got, want);
             }
         }
 

@@ -18,7 +18,7 @@ use envoy_math::{Aabb, Float};
 ///
 /// Encoded in 32 bits so a traversal stack entry stays 8 bytes with its distance: bit 31 set
 /// marks a leaf, whose bits 27–30 hold the pack count minus one and bits 0–26 the first pack.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(transparent)]
 pub struct ChildRef(pub u32);
 

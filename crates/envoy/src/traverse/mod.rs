@@ -12,7 +12,9 @@ mod wide_stack;
 pub(crate) use bvh2_stack::BoxRay;
 pub(crate) use bvh2_stack::traverse_bvh2;
 pub(crate) use bvh2_stackless::{PathIndex, traverse_bvh2_stackless};
-pub(crate) use wide_stack::{Stack, WideTraversal, new_stack, traverse_wide};
+pub(crate) use wide_stack::{
+    SortedStack, Stack, WalkStack, WideTraversal, new_stack, traverse_wide,
+};
 
 /// Where a traversal reports its work. `()` ignores everything at no cost.
 pub trait Counters {

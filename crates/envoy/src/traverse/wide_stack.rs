@@ -13,6 +13,14 @@
 //! Leaves are handed to the [`LeafQuery`] (triangle packs, tested in SIMD by the caller's
 //! kernel).
 //!
+//! [`WideTraversal::step_sorted`] is the same walk without those branches: every node pushes
+//! all its hit children through a sorting network ([`Float::sort_to_stack_like`]) and the
+//! walk pops the top, so the only branches left are "leaf or node" and the pop's `tmax`
+//! check. It is slower for one ray alone (the network lengthens each step's chain of
+//! dependent work), and faster where a batch interleaves incoherent rays, whose hit counts
+//! are unpredictable: there a mispredicted branch discards the work of every ray in flight
+//! (see `query_batch` in `triangle_bvh::wide` for the figures).
+//!
 //! The box test is the conservative one of the binary traversal ([`super::bvh2_stack`]):
 //! `(plane − origin) · (1/dir)`, widened by `2γ(3)` relative, so rounding never culls a box the
 //! ray touches; the `0·∞` NaN of a ray lying in a slab plane is dropped by operand order (the
@@ -45,6 +53,82 @@ pub(crate) type Stack = [MaybeUninit<StackEntry>; STACK_SIZE];
 #[inline(always)]
 pub(crate) const fn new_stack() -> Stack {
     [const { MaybeUninit::uninit() }; STACK_SIZE]
+}
+
+/// The stack of [`WideTraversal::step_sorted`], structure-of-arrays (the sorting network
+/// stores a node's children and their distances as two vectors), with room above the top for
+/// a whole node's push. Entries below the traversal's `sp` are initialised; uninitialised
+/// otherwise, as [`Stack`] is.
+pub(crate) struct SortedStack {
+    refs: [MaybeUninit<u32>; STACK_SIZE + 8],
+    dists: [MaybeUninit<f32>; STACK_SIZE + 8],
+}
+
+impl SortedStack {
+    /// A fresh, uninitialised stack.
+    pub(crate) const NEW: Self = Self {
+        refs: [const { MaybeUninit::uninit() }; STACK_SIZE + 8],
+        dists: [const { MaybeUninit::uninit() }; STACK_SIZE + 8],
+    };
+}
+
+/// A walk's stack and the step that uses it: lets one batch driver run either step.
+pub(crate) trait WalkStack: Sized {
+    /// A fresh stack.
+    const NEW: Self;
+    /// One step of `walk` ([`WideTraversal::step`] or [`WideTraversal::step_sorted`]).
+    fn step<B, const W: usize, N, Q, C>(
+        walk: &mut WideTraversal<B>,
+        nodes: &[N],
+        query: &mut Q,
+        counters: &mut C,
+        stack: &mut Self,
+    ) -> bool
+    where
+        B: Float<Array = [f32; W]>,
+        N: WideNodeRead<W>,
+        Q: LeafQuery,
+        C: Counters;
+}
+
+impl WalkStack for Stack {
+    const NEW: Self = new_stack();
+    #[inline(always)]
+    fn step<B, const W: usize, N, Q, C>(
+        walk: &mut WideTraversal<B>,
+        nodes: &[N],
+        query: &mut Q,
+        counters: &mut C,
+        stack: &mut Self,
+    ) -> bool
+    where
+        B: Float<Array = [f32; W]>,
+        N: WideNodeRead<W>,
+        Q: LeafQuery,
+        C: Counters,
+    {
+        walk.step(nodes, query, counters, stack)
+    }
+}
+
+impl WalkStack for SortedStack {
+    const NEW: Self = SortedStack::NEW;
+    #[inline(always)]
+    fn step<B, const W: usize, N, Q, C>(
+        walk: &mut WideTraversal<B>,
+        nodes: &[N],
+        query: &mut Q,
+        counters: &mut C,
+        stack: &mut Self,
+    ) -> bool
+    where
+        B: Float<Array = [f32; W]>,
+        N: WideNodeRead<W>,
+        Q: LeafQuery,
+        C: Counters,
+    {
+        walk.step_sorted(nodes, query, counters, stack)
+    }
 }
 
 /// One ray's walk through a wide tree, advanced one node or leaf at a time by
@@ -83,8 +167,18 @@ impl<B: Float> WideTraversal<B> {
             id_near: [proof; 3],
             id_far: [proof; 3],
             widen_after: false,
-            near: [0, 1, 2].map(|a| PlaneRow::new(0, a)),
-            far: [0, 1, 2].map(|a| PlaneRow::new(1, a)),
+            // Placeholders (`restart` sets them), written out: `array::map` is not always
+            // inlined, and its code then runs for every ray.
+            near: [
+                PlaneRow::new(0, 0),
+                PlaneRow::new(0, 1),
+                PlaneRow::new(0, 2),
+            ],
+            far: [
+                PlaneRow::new(1, 0),
+                PlaneRow::new(1, 1),
+                PlaneRow::new(1, 2),
+            ],
             tmin: proof,
             cur: ChildRef::node(0),
             sp: 0,
@@ -162,35 +256,7 @@ impl<B: Float> WideTraversal<B> {
             return self.pop(query, stack);
         }
         let node = &nodes[self.cur.index()];
-        let proof = self.tmin;
-        let (o, nr, fr) = (&self.o, &self.near, &self.far);
-        // `slab` is a plain function, not a closure: a closure that LLVM declines to inline
-        // loses the caller's target features, and every lane operation in it becomes a call
-        // (the 1M-triangle sphere's bvh8q primary rays ran 5× slower that way).
-        let (idn, idf) = (&self.id_near, &self.id_far);
-        let near = slab(node, proof, o, idn, nr[0], 0).fast_max(
-            slab(node, proof, o, idn, nr[1], 1).fast_max(
-                slab(node, proof, o, idn, nr[2], 2).fast_max(proof.splat_like(f32::NEG_INFINITY)),
-            ),
-        );
-        let far = slab(node, proof, o, idf, fr[0], 0).fast_min(
-            slab(node, proof, o, idf, fr[1], 1).fast_min(
-                slab(node, proof, o, idf, fr[2], 2).fast_min(proof.splat_like(f32::INFINITY)),
-            ),
-        );
-        let (near, far) = if self.widen_after {
-            // Scaling (not adding) keeps ±inf (parallel rays, empty slots) infinite.
-            let slack = proof.splat_like(SLACK);
-            let one = proof.splat_like(1.0);
-            (
-                near * (one - slack.copysign(near)),
-                far * (one + slack.copysign(far)),
-            )
-        } else {
-            (near, far)
-        };
-        let near = near.fast_max(self.tmin);
-        let far = far.fast_min(proof.splat_like(query.tmax()));
+        let (near, far) = self.entry_exit(node, query.tmax());
         let mut mask = near.simd_le(far).bitmask() & node.slot_mask();
         let children = node.children();
         if mask == 0 {
@@ -264,6 +330,115 @@ impl<B: Float> WideTraversal<B> {
         // SAFETY: `sp` is below the old `sp`: an entry written above.
         self.cur = unsafe { stack[sp].assume_init().0 };
         true
+    }
+
+    /// The ray's entry and exit distances for each of `node`'s `W` children, clipped to
+    /// `[tmin, tmax]`: a child is hit where entry ≤ exit.
+    #[inline(always)]
+    fn entry_exit<const W: usize, N>(&self, node: &N, tmax: f32) -> (B, B)
+    where
+        B: Float<Array = [f32; W]>,
+        N: WideNodeRead<W>,
+    {
+        let proof = self.tmin;
+        let (o, nr, fr) = (&self.o, &self.near, &self.far);
+        // `slab` is a plain function, not a closure: a closure that LLVM declines to inline
+        // loses the caller's target features, and every lane operation in it becomes a call
+        // (the 1M-triangle sphere's bvh8q primary rays ran 5× slower that way).
+        let (idn, idf) = (&self.id_near, &self.id_far);
+        let near = slab(node, proof, o, idn, nr[0], 0).fast_max(
+            slab(node, proof, o, idn, nr[1], 1).fast_max(
+                slab(node, proof, o, idn, nr[2], 2).fast_max(proof.splat_like(f32::NEG_INFINITY)),
+            ),
+        );
+        let far = slab(node, proof, o, idf, fr[0], 0).fast_min(
+            slab(node, proof, o, idf, fr[1], 1).fast_min(
+                slab(node, proof, o, idf, fr[2], 2).fast_min(proof.splat_like(f32::INFINITY)),
+            ),
+        );
+        let (near, far) = if self.widen_after {
+            // Scaling (not adding) keeps ±inf (parallel rays, empty slots) infinite.
+            let slack = proof.splat_like(SLACK);
+            let one = proof.splat_like(1.0);
+            (
+                near * (one - slack.copysign(near)),
+                far * (one + slack.copysign(far)),
+            )
+        } else {
+            (near, far)
+        };
+        let near = near.fast_max(self.tmin);
+        let far = far.fast_min(proof.splat_like(tmax));
+        (near, far)
+    }
+
+    /// [`WideTraversal::step`] without branches on the boxes hit: every hit child is pushed,
+    /// ordered by entry distance through a sorting network ([`Float::sort_to_stack_like`]),
+    /// and the walk goes on with the top of the stack. Closest-hit queries put the nearest on
+    /// top; any-hit queries the farthest (the far-first guess of [`WideTraversal::step`],
+    /// for all the children). The tree, the box tests and so the closest hits are those of
+    /// `step`; only the order of visits may differ (for distances a few ulps apart), and with
+    /// it an any-hit query's hit and the work counted.
+    #[inline(always)]
+    pub(crate) fn step_sorted<const W: usize, N, Q, C>(
+        &mut self,
+        nodes: &[N],
+        query: &mut Q,
+        counters: &mut C,
+        stack: &mut SortedStack,
+    ) -> bool
+    where
+        B: Float<Array = [f32; W]>,
+        N: WideNodeRead<W>,
+        Q: LeafQuery,
+        C: Counters,
+    {
+        counters.node_visited();
+        if self.cur.is_leaf() {
+            let (first, count) = self.cur.packs();
+            counters.primitives_tested(query.leaf_primitives(first as u32, count as u32));
+            if query.leaf(first as u32, count as u32) && Q::ANY_HIT {
+                return false;
+            }
+            return self.pop_sorted(nodes, query, stack);
+        }
+        let node = &nodes[self.cur.index()];
+        let (near, far) = self.entry_exit(node, query.tmax());
+        let mask = near.simd_le(far).bitmask() & node.slot_mask();
+        let children: &[u32] = bytemuck::cast_slice(node.children().as_slice());
+        let sp = self.sp;
+        // At most `W − 1` entries are pending per level of the tree, so `sp ≤ STACK_SIZE` and
+        // the slices hold the 8 ≥ `W` entries above it that the push may write.
+        let pushed = near.sort_to_stack_like(
+            mask,
+            children,
+            &mut stack.refs[sp..],
+            &mut stack.dists[sp..],
+            Q::ANY_HIT,
+        );
+        self.sp = sp + pushed;
+        // With children pushed, their nearest (farthest for any-hit) is on top, and the pop
+        // takes it at once: its distance is within `tmax`, as the box test just checked.
+        self.pop_sorted(nodes, query, stack)
+    }
+
+    /// [`WideTraversal::pop`] for the sorted stack, prefetching what it continues with (that
+    /// entry is visited next, and `step_sorted` prefetches nothing when it pushes).
+    #[inline(always)]
+    fn pop_sorted<N, Q: LeafQuery>(&mut self, nodes: &[N], query: &Q, stack: &SortedStack) -> bool {
+        while self.sp > 0 {
+            self.sp -= 1;
+            // SAFETY: entries below the old `sp` are initialised (the stack's invariant: the
+            // push wrote every entry it counted).
+            let t = unsafe { stack.dists[self.sp].assume_init() };
+            if t <= query.tmax() {
+                // SAFETY: as above.
+                self.cur = ChildRef(unsafe { stack.refs[self.sp].assume_init() });
+                prefetch_ref(nodes, query, self.cur);
+                return true;
+            }
+        }
+        false
     }
 
     /// Continues with the nearest pending entry that can still hold a closer hit; false when

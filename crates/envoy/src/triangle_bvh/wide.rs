@@ -12,7 +12,9 @@ use crate::bvh::{
 };
 use crate::intersect::{PackHit, PackKernel, PackRay, TrianglePack, Watertight};
 use crate::memory::reserve_huge;
-use crate::traverse::{Counters, LeafQuery, Stack, WideTraversal, new_stack, traverse_wide};
+use crate::traverse::{
+    Counters, LeafQuery, SortedStack, Stack, WalkStack, WideTraversal, traverse_wide,
+};
 use crate::{Hit, Ray, TriangleMesh};
 #[cfg(all(
     any(target_arch = "x86", target_arch = "x86_64"),
@@ -328,10 +330,65 @@ pub(crate) fn start_query<'a, L: Float<Array = [f32; P]>, const P: usize, const 
     }
 }
 
-/// Rays `rays` into `hits`, in box lanes `B` and pack lanes `L` (whatever ISA the caller was
-/// compiled for): [`query_batch`] over packs.
+/// How a batch walks its rays (see [`BatchMode::choose`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum BatchMode {
+    /// One ray at a time, each to the end, with [`WideTraversal::step`].
+    OneByOne,
+    /// [`IN_FLIGHT`] rays interleaved, each advanced one [`WideTraversal::step`] in turn.
+    Interleaved,
+    /// [`IN_FLIGHT`] rays interleaved with [`WideTraversal::step_sorted`].
+    Sorted,
+}
+
+impl BatchMode {
+    /// The mode for `rays` through a wide tree of `tree_bytes` (nodes and leaves), in box
+    /// lanes that sort in registers or not ([`Float::SORTS_IN_REGISTERS`]). The per-ISA entry
+    /// points choose it first (in their ISA's code) and then call a function compiled for the
+    /// sorted mode alone or one for the others, so that the sorted walk is not inlined into
+    /// the same function as the walks it does not replace.
+    ///
+    /// Single rays, small trees (which stay in cache, see [`INTERLEAVE_MIN_BYTES`]) and
+    /// coherent rays in trees under [`COHERENT_INTERLEAVE_MIN_BYTES`] go one by one; other
+    /// coherent rays are interleaved; incoherent rays in large trees take the sorted step
+    /// where it runs in registers. Closest hits are the same in every mode, bit for bit.
+    ///
+    /// The sorted step, against [`WideTraversal::step`], both interleaved 16 at a time (2-core
+    /// Zen 5 EPYC, binned BVH8, 10^6 rays per set, one thread, closest / any hit, Mrays/s):
+    /// 1M sphere incoherent 5.56 / 6.73 → 6.48 / 7.17, centre 5.50 / 6.72 → 5.76 / 6.54,
+    /// bounce 7.06 / 6.98 → 6.59 / 6.63; dragon (871K) incoherent 6.64 / 7.83 → 7.81 / 8.75,
+    /// centre 3.95 / 4.92 → 4.69 / 5.53, bounce 4.41 / 5.17 → 4.70 / 4.84. Two threads: the
+    /// same gains (dragon centre 7.72 → 9.06). Coherent rays (primary, shadow) ran even or
+    /// slower with it, and one ray at a time it is much slower everywhere (sponza incoherent
+    /// 4.86 → 4.23, the 10k-triangle sphere's primary rays 26.4 → 17.1): the network's
+    /// latency is then on the critical path, where interleaving hides it. Interleaving the
+    /// cache-resident trees with it helped their incoherent rays (sponza 4.86 → 5.53, four in
+    /// flight) but cost their centre and bounce rays as much, so they stay one ray at a time.
+    #[inline(always)]
+    pub(crate) fn choose(tree_bytes: usize, rays: &[Ray], sorts_in_registers: bool) -> Self {
+        if rays.len() <= 1 || tree_bytes < INTERLEAVE_MIN_BYTES {
+            BatchMode::OneByOne
+        } else if coherent(rays) {
+            if tree_bytes < COHERENT_INTERLEAVE_MIN_BYTES {
+                BatchMode::OneByOne
+            } else {
+                BatchMode::Interleaved
+            }
+        } else if sorts_in_registers {
+            BatchMode::Sorted
+        } else {
+            BatchMode::Interleaved
+        }
+    }
+}
+
+/// Rays `rays` into `hits` in `mode` (one the caller chose by [`BatchMode::choose`]), in box
+/// lanes `B` and pack lanes `L` (whatever ISA the caller was compiled for): [`query_batch`]
+/// over packs. With `SORTED` the sorted mode alone is compiled (and must be the mode), without
+/// it every other.
 #[inline(always)]
-fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, N, C>(
+fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, N, C, const SORTED: bool>(
+    mode: BatchMode,
     nodes: &[N],
     packs: &[TrianglePack<P>],
     rays: &[Ray],
@@ -343,20 +400,26 @@ fn query_chunk<B, L, const W: usize, const P: usize, const ANY: bool, N, C>(
     N: WideNodeRead<W>,
     C: Counters,
 {
-    let tree_bytes = std::mem::size_of_val(nodes) + std::mem::size_of_val(packs);
-    query_batch::<B, W, N, _, C>(nodes, tree_bytes, rays, hits, counters, |ray| {
+    debug_assert_eq!(SORTED, mode == BatchMode::Sorted);
+    let mode = if SORTED {
+        BatchMode::Sorted
+    } else if mode == BatchMode::Sorted {
+        BatchMode::Interleaved
+    } else {
+        mode
+    };
+    query_batch::<B, W, N, _, C>(mode, nodes, rays, hits, counters, |ray| {
         start_query::<L, P, ANY>(packs, ray)
     });
 }
 
-/// Rays `rays` into `hits` through the wide tree `nodes` (of `tree_bytes` with its leaves), with
-/// the leaf queries `new_query` makes, in box lanes `B`. One ray is walked to the end on its
-/// own; more are interleaved, up to [`IN_FLIGHT`] at a time, each advanced by one node or leaf
-/// in turn. Every ray's walk, and so its hit, is the same either way.
+/// Rays `rays` into `hits` through the wide tree `nodes`, in `mode`, with the leaf queries
+/// `new_query` makes, in box lanes `B`. Every ray's walk gives the same closest hit in every
+/// mode; an any-hit query may report another of its hits in the sorted mode.
 #[inline(always)]
 pub(crate) fn query_batch<B, const W: usize, N, Q, C>(
+    mode: BatchMode,
     nodes: &[N],
-    tree_bytes: usize,
     rays: &[Ray],
     hits: &mut [Hit],
     counters: &mut C,
@@ -369,20 +432,59 @@ pub(crate) fn query_batch<B, const W: usize, N, Q, C>(
 {
     // One CPU check per chunk; every other `B` value derives from this one.
     let proof = B::splat(0.0);
-    let one_by_one = tree_bytes < INTERLEAVE_MIN_BYTES
-        || (tree_bytes < COHERENT_INTERLEAVE_MIN_BYTES && coherent(rays));
-    if rays.len() == 1 || nodes.is_empty() || one_by_one {
-        for (ray, hit) in rays.iter().zip(hits) {
-            counters.ray_traced();
-            *hit = Hit::MISS;
-            if ray.is_valid() && !nodes.is_empty() {
-                let mut q = new_query(ray);
-                traverse_wide(proof, nodes, ray, &mut q, counters);
-                *hit = q.finish(counters);
-            }
-        }
-        return;
+    if nodes.is_empty() || mode == BatchMode::OneByOne {
+        return one_by_one(proof, nodes, rays, hits, counters, new_query);
     }
+    if mode == BatchMode::Sorted {
+        return interleaved::<B, W, N, Q, C, SortedStack>(
+            proof, nodes, rays, hits, counters, new_query,
+        );
+    }
+    interleaved::<B, W, N, Q, C, Stack>(proof, nodes, rays, hits, counters, new_query)
+}
+
+/// [`query_batch`] one ray at a time, each walked to the end with [`WideTraversal::step`].
+#[inline(always)]
+fn one_by_one<B, const W: usize, N, Q, C>(
+    proof: B,
+    nodes: &[N],
+    rays: &[Ray],
+    hits: &mut [Hit],
+    counters: &mut C,
+    new_query: impl Fn(&Ray) -> Q,
+) where
+    B: Float<Array = [f32; W]>,
+    N: WideNodeRead<W>,
+    Q: BatchQuery,
+    C: Counters,
+{
+    for (ray, hit) in rays.iter().zip(hits) {
+        counters.ray_traced();
+        *hit = Hit::MISS;
+        if ray.is_valid() && !nodes.is_empty() {
+            let mut q = new_query(ray);
+            traverse_wide(proof, nodes, ray, &mut q, counters);
+            *hit = q.finish(counters);
+        }
+    }
+}
+
+/// [`query_batch`] with [`IN_FLIGHT`] walks interleaved, each with a stack `S` and its step.
+/// `nodes` must not be empty.
+#[inline(always)]
+fn interleaved<B, const W: usize, N, Q, C, S: WalkStack>(
+    proof: B,
+    nodes: &[N],
+    rays: &[Ray],
+    hits: &mut [Hit],
+    counters: &mut C,
+    new_query: impl Fn(&Ray) -> Q,
+) where
+    B: Float<Array = [f32; W]>,
+    N: WideNodeRead<W>,
+    Q: BatchQuery,
+    C: Counters,
+{
     // Per in-flight slot: the ray index (or one of the two markers), its walk, its query and
     // its stack, each in its own array and rewritten field by field, so that starting a ray
     // moves no large value (a move of a few hundred bytes becomes an out-of-line `memcpy`).
@@ -390,7 +492,7 @@ pub(crate) fn query_batch<B, const W: usize, N, Q, C>(
     const NEEDS_RAY: usize = usize::MAX;
     /// No ray is left for the slot.
     const DRAINED: usize = usize::MAX - 1;
-    let mut stacks: [Stack; IN_FLIGHT] = [const { new_stack() }; IN_FLIGHT];
+    let mut stacks: [S; IN_FLIGHT] = [const { S::NEW }; IN_FLIGHT];
     let idle = Ray::new(Vec3::ZERO, Vec3::new(0.0, 0.0, 1.0));
     let mut index = [NEEDS_RAY; IN_FLIGHT];
     let mut walks: [WideTraversal<B>; IN_FLIGHT] =
@@ -425,7 +527,13 @@ pub(crate) fn query_batch<B, const W: usize, N, Q, C>(
         if i == DRAINED {
             continue;
         }
-        if !walks[k].step(nodes, &mut queries[k], counters, &mut stacks[k]) {
+        if !S::step(
+            &mut walks[k],
+            nodes,
+            &mut queries[k],
+            counters,
+            &mut stacks[k],
+        ) {
             hits[i] = queries[k].finish(counters);
             index[k] = NEEDS_RAY;
         }
@@ -448,6 +556,7 @@ macro_rules! wide_dispatch {
             hits: &mut [Hit],
             counters: &mut C,
         ) {
+            let tree_bytes = std::mem::size_of_val(nodes) + std::mem::size_of_val(packs);
             #[cfg(all(
                 any(target_arch = "x86", target_arch = "x86_64"),
                 target_feature = "sse2"
@@ -456,64 +565,120 @@ macro_rules! wide_dispatch {
                 /// # Safety
                 /// The CPU must support SSE4.2.
                 #[target_feature(enable = "sse4.2")]
-                unsafe fn sse42<N: WideNodeRead<$w>, const ANY: bool, C: Counters>(
+                unsafe fn sse42<
+                    N: WideNodeRead<$w>,
+                    const ANY: bool,
+                    C: Counters,
+                    const SORTED: bool,
+                >(
+                    mode: BatchMode,
                     nodes: &[N],
                     packs: &[TrianglePack<$p>],
                     rays: &[Ray],
                     hits: &mut [Hit],
                     counters: &mut C,
                 ) {
-                    query_chunk::<$box_sse, $pack_sse, $w, $p, ANY, N, C>(
-                        nodes, packs, rays, hits, counters,
+                    query_chunk::<$box_sse, $pack_sse, $w, $p, ANY, N, C, SORTED>(
+                        mode, nodes, packs, rays, hits, counters,
                     )
                 }
                 /// # Safety
                 /// The CPU must support AVX2 and FMA.
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2<N: WideNodeRead<$w>, const ANY: bool, C: Counters>(
+                unsafe fn avx2<
+                    N: WideNodeRead<$w>,
+                    const ANY: bool,
+                    C: Counters,
+                    const SORTED: bool,
+                >(
+                    mode: BatchMode,
                     nodes: &[N],
                     packs: &[TrianglePack<$p>],
                     rays: &[Ray],
                     hits: &mut [Hit],
                     counters: &mut C,
                 ) {
-                    query_chunk::<$box_avx2, $pack_avx2, $w, $p, ANY, N, C>(
-                        nodes, packs, rays, hits, counters,
+                    query_chunk::<$box_avx2, $pack_avx2, $w, $p, ANY, N, C, SORTED>(
+                        mode, nodes, packs, rays, hits, counters,
                     )
                 }
                 /// # Safety
                 /// The CPU must support AVX-512 F/BW/DQ/VL, AVX2 and FMA.
                 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-                unsafe fn avx512<N: WideNodeRead<$w>, const ANY: bool, C: Counters>(
+                unsafe fn avx512<
+                    N: WideNodeRead<$w>,
+                    const ANY: bool,
+                    C: Counters,
+                    const SORTED: bool,
+                >(
+                    mode: BatchMode,
                     nodes: &[N],
                     packs: &[TrianglePack<$p>],
                     rays: &[Ray],
                     hits: &mut [Hit],
                     counters: &mut C,
                 ) {
-                    query_chunk::<$box_avx2, $pack_avx2, $w, $p, ANY, N, C>(
-                        nodes, packs, rays, hits, counters,
+                    query_chunk::<$box_avx2, $pack_avx2, $w, $p, ANY, N, C, SORTED>(
+                        mode, nodes, packs, rays, hits, counters,
                     )
+                }
+                // The mode is chosen in the ISA's code too: `coherent`, compiled for the
+                // baseline ISA, ran 22 instructions per camera ray (callgrind).
+                /// # Safety
+                /// The CPU must support AVX2 and FMA.
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2_mode(tree_bytes: usize, rays: &[Ray]) -> BatchMode {
+                    BatchMode::choose(tree_bytes, rays, <$box_avx2>::SORTS_IN_REGISTERS)
+                }
+                /// # Safety
+                /// The CPU must support AVX-512 F/BW/DQ/VL, AVX2 and FMA.
+                #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+                unsafe fn avx512_mode(tree_bytes: usize, rays: &[Ray]) -> BatchMode {
+                    BatchMode::choose(tree_bytes, rays, <$box_avx2>::SORTS_IN_REGISTERS)
                 }
                 match isa.get() {
                     Isa::Sse42 => {
+                        let mode =
+                            BatchMode::choose(tree_bytes, rays, <$box_sse>::SORTS_IN_REGISTERS);
                         // SAFETY: an `AvailableIsa` is only made for a level the CPU has.
-                        return unsafe { sse42::<N, ANY, C>(nodes, packs, rays, hits, counters) };
+                        return unsafe {
+                            if mode == BatchMode::Sorted {
+                                sse42::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
+                            } else {
+                                sse42::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
+                            }
+                        };
                     }
                     Isa::Avx2 => {
                         // SAFETY: as above (AVX2 + FMA detected).
-                        return unsafe { avx2::<N, ANY, C>(nodes, packs, rays, hits, counters) };
+                        return unsafe {
+                            let mode = avx2_mode(tree_bytes, rays);
+                            if mode == BatchMode::Sorted {
+                                avx2::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
+                            } else {
+                                avx2::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
+                            }
+                        };
                     }
                     Isa::Avx512 => {
                         // SAFETY: as above (AVX-512 F/BW/DQ/VL, AVX2, FMA detected).
-                        return unsafe { avx512::<N, ANY, C>(nodes, packs, rays, hits, counters) };
+                        return unsafe {
+                            let mode = avx512_mode(tree_bytes, rays);
+                            if mode == BatchMode::Sorted {
+                                avx512::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
+                            } else {
+                                avx512::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
+                            }
+                        };
                     }
                     Isa::Scalar => {}
                 }
             }
             let _ = isa;
-            query_chunk::<$box_portable, $pack_portable, $w, $p, ANY, N, C>(
-                nodes, packs, rays, hits, counters,
+            // The portable lanes sort by the trait's loop: never the sorted mode.
+            let mode = BatchMode::choose(tree_bytes, rays, false);
+            query_chunk::<$box_portable, $pack_portable, $w, $p, ANY, N, C, false>(
+                mode, nodes, packs, rays, hits, counters,
             )
         }
     };
@@ -579,17 +744,17 @@ mod tests {
     use crate::rays::{RayKind, generate_rays};
     use envoy_math::Aabb;
 
-    /// `rays` through `wide` by [`query_batch`], as if the tree were `tree_bytes` large, in the
-    /// portable lane types.
-    fn batch<const ANY: bool>(
+    /// `rays` through `wide` by [`query_batch`] in `mode`, in box lanes `B` (and the portable
+    /// pack lanes).
+    fn batch<B: Float<Array = [f32; 8]>, const ANY: bool>(
         wide: &WideTriangles<8, 4>,
         rays: &[Ray],
-        tree_bytes: usize,
+        mode: BatchMode,
     ) -> Vec<Hit> {
         let mut hits = vec![Hit::MISS; rays.len()];
-        query_batch::<F32x8, 8, WideNode<8>, _, ()>(
+        query_batch::<B, 8, WideNode<8>, _, ()>(
+            mode,
             &wide.tree.nodes,
-            tree_bytes,
             rays,
             &mut hits,
             &mut (),
@@ -598,12 +763,14 @@ mod tests {
         hits
     }
 
-    /// The interleaved walk, which only trees over 16 MiB (32 MiB for coherent rays) get,
-    /// answers every ray as the walk of one ray at a time does: the same hit, bit for bit, for
-    /// coherent and incoherent batches, with invalid rays among them and batches shorter than
-    /// the walks kept in flight.
+    /// Every mode answers every ray as the walk of one ray at a time does: the same closest
+    /// hit, bit for bit, for coherent and incoherent batches, with invalid rays among them and
+    /// batches shorter than the walks kept in flight; the same any-hit answers when
+    /// interleaved, and in the sorted mode (whose order of visits differs) a hit exactly where
+    /// there is one, on a triangle the ray does hit there. The sorted mode runs both the
+    /// trait's sorting loop (portable lanes) and the AVX network where the CPU has it.
     #[test]
-    fn interleaved_batches_match_one_ray_at_a_time() {
+    fn every_batch_mode_matches_one_ray_at_a_time() {
         let mesh = crate::procedural::sphere(40, 80);
         let boxes: Vec<Aabb> = (0..mesh.triangle_count())
             .map(|i| mesh.triangle_bounds(i))
@@ -611,6 +778,17 @@ mod tests {
         let bvh = build_bvh2(&boxes, &BuildOptions::default());
         let options = CollapseOptions::for_pack_width(4);
         let wide = WideTriangles::<8, 4>::new(&bvh, &mesh, &options).unwrap();
+        let check = |rays: &[Ray], closest: &[Hit], any: &[Hit], what: &str| {
+            for ((ray, c), a) in rays.iter().zip(closest).zip(any) {
+                assert_eq!(c.is_hit(), a.is_hit(), "{what}: {ray:?}");
+                if a.is_hit() {
+                    let tri = mesh.triangle(a.prim as usize);
+                    let own = crate::intersect::intersect_watertight(ray, &tri);
+                    assert_eq!(own.map(|h| h.t), Some(a.t), "{what}: {ray:?} {a:?}");
+                    assert!(a.t >= c.t, "{what}: any {a:?} before closest {c:?}");
+                }
+            }
+        };
         for kind in RayKind::ALL {
             let mut rays = generate_rays(kind, &bvh.bounds(), 700, 11);
             for i in (5..rays.len()).step_by(41) {
@@ -619,19 +797,88 @@ mod tests {
             let total = rays.len();
             for n in [1, 3, IN_FLIGHT, IN_FLIGHT + 1, total] {
                 let rays = &rays[..n];
-                let one_by_one = batch::<false>(&wide, rays, 0);
+                let what = format!("{kind:?}, {n} rays");
+                let closest = batch::<F32x8, false>(&wide, rays, BatchMode::OneByOne);
+                let any = batch::<F32x8, true>(&wide, rays, BatchMode::OneByOne);
                 if n == total {
-                    assert!(one_by_one.iter().any(|h| h.is_hit()), "{kind:?}: no hit");
+                    assert!(closest.iter().any(|h| h.is_hit()), "{what}: no hit");
                 }
+                check(rays, &closest, &any, &what);
+                let interleaved = BatchMode::Interleaved;
                 assert_eq!(
-                    one_by_one,
-                    batch::<false>(&wide, rays, usize::MAX),
-                    "{kind:?}, {n}"
+                    closest,
+                    batch::<F32x8, false>(&wide, rays, interleaved),
+                    "{what}"
                 );
                 assert_eq!(
-                    batch::<true>(&wide, rays, 0),
-                    batch::<true>(&wide, rays, usize::MAX),
-                    "{kind:?}, {n}, any-hit"
+                    any,
+                    batch::<F32x8, true>(&wide, rays, interleaved),
+                    "{what}"
+                );
+                let sorted = BatchMode::Sorted;
+                let any_sorted = batch::<F32x8, true>(&wide, rays, sorted);
+                assert_eq!(
+                    closest,
+                    batch::<F32x8, false>(&wide, rays, sorted),
+                    "{what}"
+                );
+                check(rays, &closest, &any_sorted, &format!("{what}, sorted"));
+                #[cfg(all(
+                    any(target_arch = "x86", target_arch = "x86_64"),
+                    target_feature = "sse2"
+                ))]
+                if Isa::Avx2.is_available() {
+                    use envoy_math::x86::F32x8Avx;
+                    assert_eq!(
+                        closest,
+                        batch::<F32x8Avx, false>(&wide, rays, sorted),
+                        "{what}"
+                    );
+                    // The network orders as the loop does: the same any-hit answers.
+                    assert_eq!(
+                        any_sorted,
+                        batch::<F32x8Avx, true>(&wide, rays, sorted),
+                        "{what}, AVX"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Which walk a batch gets: one by one for single rays and cached trees (and coherent
+    /// rays in mid-sized ones), the sorted step for incoherent rays in large trees where it
+    /// runs in registers, interleaved otherwise.
+    #[test]
+    fn batch_modes_by_tree_size_and_coherence() {
+        let b = Aabb::new(Vec3::ZERO, Vec3::ONE);
+        // A row's worth of camera rays of a 1000-pixel image: within 12° of each other.
+        let cam = crate::rays::Camera::looking_at(&b);
+        let coherent: Vec<Ray> = (0..256).map(|x| cam.ray(x, 500, 1000, 1000)).collect();
+        let incoherent = generate_rays(RayKind::Incoherent, &b, 256, 1);
+        let (small, mid, large) = (1 << 20, 24 << 20, 64 << 20);
+        use BatchMode::*;
+        for sorts in [false, true] {
+            for (bytes, rays, want) in [
+                (large, &coherent[..1], OneByOne),
+                (small, &coherent[..], OneByOne),
+                (small, &incoherent[..], OneByOne),
+                (mid, &coherent[..], OneByOne),
+                (large, &coherent[..], Interleaved),
+                (
+                    mid,
+                    &incoherent[..],
+                    if sorts { Sorted } else { Interleaved },
+                ),
+                (
+                    large,
+                    &incoherent[..],
+                    if sorts { Sorted } else { Interleaved },
+                ),
+            ] {
+                assert_eq!(
+                    BatchMode::choose(bytes, rays, sorts),
+                    want,
+                    "{bytes} {sorts}"
                 );
             }
         }

@@ -300,18 +300,29 @@ const INTERLEAVE_MIN_BYTES: usize = 16 << 20;
 /// reworked since; which change turned the balance was not measured.)
 const COHERENT_INTERLEAVE_MIN_BYTES: usize = 32 << 20;
 
-/// True when `rays` point in nearly the same direction (within about 25° of the first), as
-/// camera rays and shadow rays towards one light do (see [`COHERENT_INTERLEAVE_MIN_BYTES`]).
+/// True when neighbouring rays of `rays` point in nearly the same direction (within about
+/// 25°) nearly everywhere, as camera rays and shadow rays towards one light do (see
+/// [`COHERENT_INTERLEAVE_MIN_BYTES`]): every fourth pair of neighbours is tested, and at least
+/// 7 in 8 of them must pass. A batch of camera rays that wraps from one image row to the next
+/// has one break and stays coherent; random directions pass about one pair in twenty.
+///
+/// (Comparing every ray with the first, as before, classed a quarter of the 1M sphere's
+/// camera-ray chunks as incoherent, those holding a row's end and the next row's start, and
+/// tested four times as many rays.)
 #[inline(always)]
 fn coherent(rays: &[Ray]) -> bool {
-    let d0 = rays[0].dir;
-    let l0 = d0.length_squared();
-    // cos ≥ 0.9 against the first ray, without square roots: d·d0 ≥ 0 and
-    // (d·d0)² ≥ 0.81·|d|²·|d0|². NaN or zero directions fail the comparisons.
-    rays.iter().all(|r| {
-        let dot = r.dir.dot(d0);
-        dot >= 0.0 && dot * dot >= 0.81 * r.dir.length_squared() * l0
-    })
+    let mut pairs = 0usize;
+    let mut close = 0usize;
+    for pair in rays.windows(2).step_by(4) {
+        let (a, b) = (pair[0].dir, pair[1].dir);
+        // cos ≥ 0.9 without square roots: a·b ≥ 0 and (a·b)² ≥ 0.81·|a|²·|b|². NaN or zero
+        // directions fail the comparisons.
+        let dot = a.dot(b);
+        pairs += 1;
+        close +=
+            (dot >= 0.0 && dot * dot >= 0.81 * a.length_squared() * b.length_squared()) as usize;
+    }
+    close * 8 >= pairs * 7
 }
 
 /// The leaf query for `ray` (valid) over `packs`.
@@ -854,6 +865,10 @@ mod tests {
         // A row's worth of camera rays of a 1000-pixel image: within 12° of each other.
         let cam = crate::rays::Camera::looking_at(&b);
         let coherent: Vec<Ray> = (0..256).map(|x| cam.ray(x, 500, 1000, 1000)).collect();
+        // The end of one row and the start of the next: still coherent.
+        let wrapped: Vec<Ray> = (872..1128)
+            .map(|i| cam.ray(i % 1000, 500 + i / 1000, 1000, 1000))
+            .collect();
         let incoherent = generate_rays(RayKind::Incoherent, &b, 256, 1);
         let (small, mid, large) = (1 << 20, 24 << 20, 64 << 20);
         use BatchMode::*;
@@ -864,6 +879,8 @@ mod tests {
                 (small, &incoherent[..], OneByOne),
                 (mid, &coherent[..], OneByOne),
                 (large, &coherent[..], Interleaved),
+                (large, &wrapped[..], Interleaved),
+                (mid, &wrapped[..], OneByOne),
                 (
                     mid,
                     &incoherent[..],

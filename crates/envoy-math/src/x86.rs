@@ -1355,6 +1355,26 @@ mod tests {
         }
     }
 
+    /// A push onto a stack of 8 entries, returning how many it pushed.
+    type StackPush<'a> = &'a dyn Fn(&mut [MaybeUninit<u32>], &mut [MaybeUninit<f32>]) -> usize;
+
+    /// The first `n` entries of a push's buffers (initialised before it), distances as bits.
+    fn pushed(
+        refs: &[MaybeUninit<u32>; 8],
+        dists: &[MaybeUninit<f32>; 8],
+        n: usize,
+    ) -> (Vec<u32>, Vec<u32>) {
+        let mut out = (Vec::new(), Vec::new());
+        for (r, d) in refs[..n].iter().zip(&dists[..n]) {
+            // SAFETY: both buffers were initialised in full before the push, which only
+            // overwrites entries.
+            let (r, d) = unsafe { (r.assume_init(), d.assume_init()) };
+            out.0.push(r);
+            out.1.push(d.to_bits());
+        }
+        out
+    }
+
     proptest! {
         #[test]
         fn sse_matches_portable(a in prop::array::uniform4(lane()), b in prop::array::uniform4(lane()), c in prop::array::uniform4(lane())) {
@@ -1377,14 +1397,11 @@ mod tests {
             largest_on_top: bool,
         ) {
             let payload: [u32; 8] = core::array::from_fn(|i| 100 + i as u32);
-            let sort = |v: &dyn Fn(&mut [MaybeUninit<u32>], &mut [MaybeUninit<f32>]) -> usize| {
+            let sort = |push: StackPush<'_>| {
                 let mut refs = [MaybeUninit::new(0u32); 8];
                 let mut dists = [MaybeUninit::new(0f32); 8];
-                let n = v(&mut refs, &mut dists);
-                // SAFETY: initialised above.
-                let refs: Vec<u32> = refs[..n].iter().map(|r| unsafe { r.assume_init() }).collect();
-                let dists: Vec<u32> = dists[..n].iter().map(|d| unsafe { d.assume_init() }.to_bits()).collect();
-                (refs, dists)
+                let n = push(&mut refs, &mut dists);
+                pushed(&refs, &dists, n)
             };
             let want = sort(&|r, d| F32x8::from_array(a).sort_to_stack_like(mask, &payload, r, d, largest_on_top));
             prop_assert_eq!(want.0.len(), (mask & 0xFF).count_ones() as usize);

@@ -19,7 +19,7 @@
 //! check. It is slower for one ray alone (the network lengthens each step's chain of
 //! dependent work), and faster where a batch interleaves incoherent rays, whose hit counts
 //! are unpredictable: there a mispredicted branch discards the work of every ray in flight
-//! (see `query_batch` in `triangle_bvh::wide` for the figures).
+//! (see `BatchMode::choose` in `triangle_bvh::wide` for the figures).
 //!
 //! The box test is the conservative one of the binary traversal ([`super::bvh2_stack`]):
 //! `(plane − origin) · (1/dir)`, widened by `2γ(3)` relative, so rounding never culls a box the

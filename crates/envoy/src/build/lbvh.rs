@@ -82,6 +82,7 @@ mod top_down;
 use super::BuildOptions;
 use super::morton::{MortonBits, spread_bits_10_lookup, spread_bits_21};
 use super::radix_sort::{RadixKey, radix_sort_keys};
+use crate::bvh::collapse::{CollapseOptions, Dp, NoDp, SolvedTable, Splits};
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Vec3};
 use rayon::prelude::*;
@@ -285,6 +286,13 @@ pub(crate) struct LbvhScratch {
     rank: Vec<u32>,
     /// The top-down pass's buffers.
     top_down: top_down::TopDownScratch,
+    /// The wide collapse that the next build should solve as it goes ([`CollapseDp`]): its
+    /// width and options. Only the top-down pass can.
+    pub(crate) collapse_request: Option<(usize, CollapseOptions)>,
+    /// The collapse DP table of the last build, by node index, when it solved one.
+    collapse_table: Vec<Splits>,
+    /// Whether `collapse_table` belongs to the tree last built, for `collapse_request`.
+    pub(crate) collapse_solved: bool,
 }
 
 impl LbvhScratch {
@@ -301,6 +309,19 @@ impl LbvhScratch {
             + capacity_bytes(&self.live)
             + capacity_bytes(&self.rank)
             + self.top_down.held_bytes()
+            + capacity_bytes(&self.collapse_table)
+    }
+
+    /// The collapse DP table that the last build solved, if it solved one.
+    pub(crate) fn solved_collapse(&self) -> Option<SolvedTable<'_>> {
+        match self.collapse_request {
+            Some((width, options)) if self.collapse_solved => Some(SolvedTable {
+                width,
+                options,
+                table: &self.collapse_table,
+            }),
+            _ => None,
+        }
     }
 }
 
@@ -423,16 +444,36 @@ fn build_with<K: LbvhKey>(
     }
 
     if options.lbvh_tree == LbvhTree::TopDown {
-        top_down::build(
-            keys,
-            boxes,
+        let (max_leaf, c_trav, c_isect) = (
             options.max_leaf_size,
             options.sah.traversal,
             options.sah.intersection,
-            &mut scratch.top_down,
-            out,
-            &mut timings,
         );
+        let (td, table) = (&mut scratch.top_down, &mut scratch.collapse_table);
+        let t = &mut timings;
+        // The pass solves the wide collapse's DP too when asked, for the widths there are.
+        scratch.collapse_solved = match scratch.collapse_request {
+            Some((8, o)) => {
+                let dp = Dp::<8>::new(&o);
+                top_down::build(
+                    keys, boxes, max_leaf, c_trav, c_isect, &dp, td, out, table, t,
+                );
+                true
+            }
+            Some((4, o)) => {
+                let dp = Dp::<4>::new(&o);
+                top_down::build(
+                    keys, boxes, max_leaf, c_trav, c_isect, &dp, td, out, table, t,
+                );
+                true
+            }
+            _ => {
+                top_down::build(
+                    keys, boxes, max_leaf, c_trav, c_isect, &NoDp, td, out, table, t,
+                );
+                false
+            }
+        };
         return timings;
     }
 
@@ -1122,6 +1163,65 @@ mod tests {
     #[test]
     fn one_and_two_threads_give_the_same_tree() {
         assert_same_tree_on_one_and_two_threads(&random_boxes(100_000, 3), Builder::Lbvh);
+    }
+
+    #[test]
+    fn the_collapse_table_solved_in_the_pass_is_the_collapses_own() {
+        // Entry for entry against `solve` on the finished tree: both widths, one part (one
+        // thread) and parts built apart and copied into place (two and three threads).
+        use crate::build::BuildScratch;
+        use crate::bvh::collapse::{CollapseOptions, solve};
+        let mut clustered = random_boxes(30_000, 19);
+        for b in clustered.iter_mut().step_by(3) {
+            *b = Aabb::from_point(Vec3::splat(0.5));
+        }
+        let inputs = [
+            random_boxes(2, 11),
+            random_boxes(9, 12),
+            random_boxes(70_000, 13),
+            clustered,
+        ];
+        let options = CollapseOptions {
+            max_leaf_packs: 3,
+            ..CollapseOptions::for_pack_width(4)
+        };
+        for boxes in &inputs {
+            for leaf in [1, 4] {
+                for threads in [1, 2, 3] {
+                    for width in [4, 8] {
+                        let pool = rayon::ThreadPoolBuilder::new()
+                            .num_threads(threads)
+                            .build()
+                            .unwrap();
+                        let opts = BuildOptions {
+                            builder: Builder::Lbvh,
+                            max_leaf_size: leaf,
+                            ..BuildOptions::default()
+                        };
+                        let mut scratch = BuildScratch::default();
+                        scratch.request_collapse(Some((width, options)));
+                        let mut tree = Bvh2::empty();
+                        pool.install(|| {
+                            super::super::build_bvh2_into(boxes, &opts, &mut scratch, &mut tree)
+                        });
+                        let solved = scratch.solved_collapse().expect("the pass solved it");
+                        assert_eq!((solved.width, solved.options), (width, options));
+                        let own = match width {
+                            4 => solve::<4>(&tree, &options),
+                            _ => solve::<8>(&tree, &options),
+                        };
+                        let entries = |t: &[Splits]| {
+                            t.iter()
+                                .map(|s| s.load(Ordering::Relaxed))
+                                .collect::<Vec<_>>()
+                        };
+                        let what =
+                            format!("n {} leaf {leaf} threads {threads} W {width}", boxes.len());
+                        assert_eq!(entries(solved.table), entries(&own), "{what}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -35,6 +35,7 @@ pub use morton::MortonBits;
 pub use sbvh::SbvhOptions;
 
 use crate::TriangleMesh;
+use crate::bvh::collapse::{CollapseOptions, SolvedTable};
 use crate::bvh::{Bvh2, Layout, SahCost};
 use crate::cluster::{ClusterSize, Partition};
 use crate::optimize::Reinsertion;
@@ -215,6 +216,19 @@ pub struct BuildScratch {
 }
 
 impl BuildScratch {
+    /// Asks the builds that follow to solve the DP of a collapse into `width`-wide nodes under
+    /// `options` as they build, where the builder can (the LBVH's top-down pass), or not to
+    /// (`None`). See [`BuildScratch::solved_collapse`].
+    pub(crate) fn request_collapse(&mut self, request: Option<(usize, CollapseOptions)>) {
+        self.lbvh.collapse_request = request;
+        self.lbvh.collapse_solved = false;
+    }
+
+    /// The collapse DP table of the tree last built, when its build solved the requested one.
+    pub(crate) fn solved_collapse(&self) -> Option<SolvedTable<'_>> {
+        self.lbvh.solved_collapse()
+    }
+
     /// Bytes these buffers hold (their capacities).
     pub(crate) fn held_bytes(&self) -> usize {
         use crate::memory::capacity_bytes;
@@ -358,7 +372,10 @@ fn build_trbvh(
         ..*options
     };
     let mut lbvh = std::mem::take(&mut scratch.trbvh.input);
+    // Treelets change the LBVH tree, so a collapse DP solved on it would be stale.
+    let request = scratch.lbvh.collapse_request.take();
     build_lbvh(boxes, all_valid, &fine, scratch, &mut lbvh);
+    scratch.lbvh.collapse_request = request;
     if lbvh.is_empty() {
         out.nodes.clear();
         out.prim_indices.clear();
@@ -423,9 +440,12 @@ pub(crate) fn build_bvh2_into_checked(
     out: &mut Bvh2,
 ) -> usize {
     let options = options.clamped();
+    scratch.lbvh.collapse_solved = false;
     let distinct = build_tree(boxes, all_valid, triangles, &options, scratch, out);
     if let Some(settings) = &options.optimize {
         crate::optimize::reinsertion::optimize(out, &options, settings);
+        // The tree changed since its DP table was solved.
+        scratch.lbvh.collapse_solved = false;
     }
     distinct
 }

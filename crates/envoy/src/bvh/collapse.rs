@@ -50,6 +50,14 @@
 //! Measured (1M sphere, LBVH tree, fresh `collapse` into BVH8, two threads, three runs of 21
 //! alternating builds, medians): 50.0 / 59.9 / 61.0 → 43.8 / 50.4 / 50.2 ms.
 //!
+//! Later, on a 2-core Zen 5 EPYC, the DP took the same 22 ms (1M sphere, LBVH tree, one
+//! thread) when its 28-term loop was replaced by the 7-term one: the time had become the walk
+//! over the binary nodes, not the arithmetic. A builder that closes its nodes bottom-up can
+//! take the DP's step itself (`CollapseDp`); the LBVH's top-down pass does, and hands the
+//! table over (`SolvedTable`), so the collapse of an LBVH tree skips the walk. Warm
+//! `TriangleBvh::rebuild` into BVH8, alternated binaries, medians of 11: one thread 100.8 /
+//! 105.2 / 100.5 → 88.4 / 91.3 / 91.5 ms, two threads 68.1 / 79.1 → 63.7 / 70.7 ms.
+//!
 //! Fresh memory is a large part of a fresh build, and on this KVM guest a 4 KiB page fault
 //! costs about 2 µs (the whole LBVH build of the 1M sphere without huge pages: 177–204 →
 //! 255–311 ms on one thread). So the wide leaves' primitive ids go to huge pages too, and the
@@ -110,7 +118,7 @@ pub enum CollapseError {
 /// slots its left child gets when it is a wide node. `split[i − 1]` for `i ≥ 2`: 0 when
 /// `i − 1` slots do as well, else the `k` of the best `dist(n, i)`. Atomic (relaxed loads and
 /// stores are plain moves) so that subtrees fill the table in parallel.
-type Splits = AtomicU64;
+pub(crate) type Splits = AtomicU64;
 
 /// The split bytes of a table entry.
 #[inline(always)]
@@ -142,6 +150,45 @@ pub fn collapse_into<const W: usize>(
     options: &CollapseOptions,
     out: &mut WideBvh<W>,
 ) -> Result<(), CollapseError> {
+    collapse_into_with(bvh, options, None, out)
+}
+
+/// A DP table that a builder solved while it built the binary tree ([`CollapseDp`]), for the
+/// width and options it was solved with.
+#[derive(Clone, Copy)]
+pub(crate) struct SolvedTable<'a> {
+    /// `W`, the wide node's slots.
+    pub(crate) width: usize,
+    /// The options it was solved with.
+    pub(crate) options: CollapseOptions,
+    /// One entry per binary node, by node index.
+    pub(crate) table: &'a [Splits],
+}
+
+impl SolvedTable<'_> {
+    /// Whether this table is the one [`solve`] would fill for `bvh`, `W` and `options`: the
+    /// same width and cost model, and an entry per node (`unique_prims` is not part of the
+    /// DP).
+    fn fits<const W: usize>(&self, bvh: &Bvh2, options: &CollapseOptions) -> bool {
+        let model = |o: &CollapseOptions| CollapseOptions {
+            unique_prims: false,
+            pack_width: o.pack_width.max(1),
+            ..*o
+        };
+        self.width == W
+            && model(&self.options) == model(options)
+            && self.table.len() == bvh.nodes.len()
+    }
+}
+
+/// [`collapse_into`], with the DP table `solved` when a builder made it for this tree (it is
+/// used only when it [fits](SolvedTable::fits); otherwise the table is solved here).
+pub(crate) fn collapse_into_with<const W: usize>(
+    bvh: &Bvh2,
+    options: &CollapseOptions,
+    solved: Option<SolvedTable<'_>>,
+    out: &mut WideBvh<W>,
+) -> Result<(), CollapseError> {
     assert!((2..=8).contains(&W), "wide nodes have 2 to 8 slots");
     let p = options.pack_width.max(1);
     out.nodes.clear();
@@ -170,18 +217,25 @@ pub fn collapse_into<const W: usize>(
         &mut out.pack_prims,
         leaf_prims + (p - 1) * bvh.nodes.len().div_ceil(2),
     );
-    let table = solve::<W>(bvh, options);
+    let own;
+    let table: &[Splits] = match solved {
+        Some(t) if t.fits::<W>(bvh, options) => t.table,
+        _ => {
+            own = solve::<W>(bvh, options);
+            &own
+        }
+    };
     let root = &bvh.nodes[0];
     if splits(&table[0])[0] == 0 {
         // The whole tree is one leaf: a root node with one slot.
-        let mut emit = Emitter::new(bvh, &table, options, out, u32::MAX);
+        let mut emit = Emitter::new(bvh, table, options, out, u32::MAX);
         emit.out.nodes.push(WideNode::EMPTY);
         let leaf = emit.leaf(0);
         emit.out.nodes[0].set_child(0, &root.bounds, leaf);
     } else if bvh.nodes.len() < SERIAL_BELOW || rayon::current_num_threads() == 1 {
-        Emitter::new(bvh, &table, options, out, u32::MAX).internal(0, 0);
+        Emitter::new(bvh, table, options, out, u32::MAX).internal(0, 0);
     } else {
-        emit_in_parts(bvh, &table, options, out);
+        emit_in_parts(bvh, table, options, out);
     }
     Ok(())
 }
@@ -430,8 +484,7 @@ fn locate(pieces: &[(usize, Piece)], i: usize, seg: &mut usize) -> (Piece, usize
 
 /// Fills the DP table bottom-up, subtrees in parallel near the root (the binary layout does
 /// not promise where a subtree's nodes are, so each node's entry is stored by its own task).
-fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Splits> {
-    let p = o.pack_width.max(1) as u32;
+pub(crate) fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Splits> {
     // Zeroed in parallel: the table is fresh memory, which the kernel clears page by page
     // in whichever thread first writes it.
     let mut table: Vec<Splits> = Vec::new();
@@ -445,9 +498,7 @@ fn solve<const W: usize>(bvh: &Bvh2, o: &CollapseOptions) -> Vec<Splits> {
     );
     let solver = Solver::<W> {
         nodes: &bvh.nodes,
-        o,
-        p,
-        max_leaf_prims: o.max_leaf_packs.clamp(1, ChildRef::MAX_LEAF_PACKS) * p,
+        dp: Dp::new(o),
         table: &table,
     };
     solver.node(0, 0);
@@ -466,9 +517,7 @@ const SERIAL_BELOW: usize = 1 << 12;
 /// The DP over one tree.
 struct Solver<'a, const W: usize> {
     nodes: &'a [Bvh2Node],
-    o: &'a CollapseOptions,
-    p: u32,
-    max_leaf_prims: u32,
+    dp: Dp<W>,
     table: &'a [Splits],
 }
 
@@ -476,16 +525,10 @@ impl<const W: usize> Solver<'_, W> {
     /// Solves the subtree of binary node `i` (at `depth`), storing its entries.
     fn node(&self, i: u32, depth: u32) -> Solved<W> {
         let n = &self.nodes[i as usize];
-        let o = self.o;
         let area = n.bounds.half_area();
         if n.is_leaf() {
-            let packs = n.count.div_ceil(self.p);
             // Its entry stays 0: a leaf.
-            return Solved {
-                cost: [area * o.pack_cost * packs as f32; W],
-                prims: n.count,
-                leaves: 1,
-            };
+            return self.dp.leaf(area, n.count);
         }
         // The children (one line) are wanted now; ask for the grandchildren's lines too, which
         // arrive while the left subtree is solved (the walk is latency-bound otherwise).
@@ -507,6 +550,85 @@ impl<const W: usize> Solver<'_, W> {
                 self.node(n.first + 1, depth + 1),
             )
         };
+        let (solved, split) = self.dp.internal(area, &ls, &rs);
+        self.table[i as usize].store(split, Ordering::Relaxed);
+        solved
+    }
+}
+
+/// The DP's step at one binary node, from its children's answers. [`solve`] takes it at every
+/// node of a finished tree; a builder that closes its nodes bottom-up can take it as it goes
+/// (the LBVH's top-down scan, [`crate::build::LbvhTree::TopDown`]), so that the collapse
+/// needs no walk of its own over the binary tree ([`SolvedTable`]). That walk, not the DP's
+/// arithmetic, was the cost: with the 28-term loop replaced by the 7-term one, `solve` on the
+/// 1M sphere's LBVH took the same 22 ms (one thread, Zen 5).
+pub(crate) trait CollapseDp: Sync {
+    /// A solved subtree, as its parent needs it.
+    type Solved: Copy + Send + Sync;
+    /// False for [`NoDp`]: nothing to compute or store.
+    const ACTIVE: bool;
+    /// A binary leaf of `count` primitives whose box has half-area `area` (its table entry
+    /// is 0).
+    fn leaf(&self, area: f32, count: u32) -> Self::Solved;
+    /// An internal node whose box has half-area `area`, over `left` and `right`: the node's
+    /// answer and its table entry.
+    fn internal(&self, area: f32, left: &Self::Solved, right: &Self::Solved)
+    -> (Self::Solved, u64);
+}
+
+/// No collapse DP, for binary trees that are not collapsed as they are built.
+pub(crate) struct NoDp;
+
+impl CollapseDp for NoDp {
+    type Solved = ();
+    const ACTIVE: bool = false;
+    #[inline(always)]
+    fn leaf(&self, _: f32, _: u32) {}
+    #[inline(always)]
+    fn internal(&self, _: f32, _: &(), _: &()) -> ((), u64) {
+        ((), 0)
+    }
+}
+
+/// The collapse DP into `W`-wide nodes under one cost model.
+#[derive(Clone, Copy)]
+pub(crate) struct Dp<const W: usize> {
+    o: CollapseOptions,
+    /// Primitives per pack.
+    p: u32,
+    /// The largest leaf, in primitives.
+    max_leaf_prims: u32,
+}
+
+impl<const W: usize> Dp<W> {
+    /// The DP for `o`.
+    pub(crate) fn new(o: &CollapseOptions) -> Self {
+        let p = o.pack_width.max(1) as u32;
+        Self {
+            o: *o,
+            p,
+            max_leaf_prims: o.max_leaf_packs.clamp(1, ChildRef::MAX_LEAF_PACKS) * p,
+        }
+    }
+}
+
+impl<const W: usize> CollapseDp for Dp<W> {
+    type Solved = Solved<W>;
+    const ACTIVE: bool = true;
+
+    #[inline(always)]
+    fn leaf(&self, area: f32, count: u32) -> Solved<W> {
+        let packs = count.div_ceil(self.p);
+        Solved {
+            cost: [area * self.o.pack_cost * packs as f32; W],
+            prims: count,
+            leaves: 1,
+        }
+    }
+
+    #[inline(always)]
+    fn internal(&self, area: f32, ls: &Solved<W>, rs: &Solved<W>) -> (Solved<W>, u64) {
+        let o = &self.o;
         let (l, r) = (&ls.cost, &rs.cost);
         let prims = ls.prims + rs.prims;
         // dist(n, j) for j = 2..=W, all 28 terms (for W = 8) in fixed loops with no branch
@@ -562,17 +684,18 @@ impl<const W: usize> Solver<'_, W> {
         for (s, e) in split.iter_mut().zip(enc) {
             *s = (e & 7) as u8;
         }
-        self.table[i as usize].store(u64::from_le_bytes(split), Ordering::Relaxed);
-        Solved {
+        let solved = Solved {
             cost,
             prims,
             leaves: (ll + lr).min(W) as u32,
-        }
+        };
+        (solved, u64::from_le_bytes(split))
     }
 }
 
 /// A solved subtree, as its parent needs it.
-struct Solved<const W: usize> {
+#[derive(Clone, Copy)]
+pub(crate) struct Solved<const W: usize> {
     /// `cost(n, 1..=W)`.
     cost: [f32; W],
     /// Primitives below it.

@@ -117,6 +117,17 @@ impl TriangleBvh {
             }
             boxes = std::mem::take(&mut self.scratch.boxes);
         }
+        let collapse = CollapseOptions {
+            unique_prims: !self.options.builder.splits_primitives(),
+            ..CollapseOptions::for_pack_width(4)
+        };
+        // A builder that can solve the wide collapse's DP as it builds is asked to.
+        let width = match self.options.layout {
+            Layout::Bvh2 | Layout::Bvh2Stackless => None,
+            Layout::Bvh4 => Some(4),
+            Layout::Bvh8 | Layout::Bvh8q => Some(8),
+        };
+        self.scratch.request_collapse(width.map(|w| (w, collapse)));
         self.triangles = build_bvh2_into_checked(
             &boxes,
             all_valid,
@@ -126,10 +137,7 @@ impl TriangleBvh {
             &mut self.bvh,
         );
         self.scratch.boxes = boxes;
-        let collapse = CollapseOptions {
-            unique_prims: !self.options.builder.splits_primitives(),
-            ..CollapseOptions::for_pack_width(4)
-        };
+        let solved = self.scratch.solved_collapse();
         // A wide tree of the same layout is rebuilt in its own memory.
         let previous = std::mem::replace(
             &mut self.storage,
@@ -144,20 +152,20 @@ impl TriangleBvh {
                 None
             }
             (Layout::Bvh4, Storage::Bvh4(mut w)) => w
-                .rebuild(&self.bvh, mesh, &collapse)
+                .rebuild(&self.bvh, mesh, &collapse, solved)
                 .is_ok()
                 .then_some(Storage::Bvh4(w)),
-            (Layout::Bvh4, _) => WideTriangles::new(&self.bvh, mesh, &collapse)
+            (Layout::Bvh4, _) => WideTriangles::new(&self.bvh, mesh, &collapse, solved)
                 .ok()
                 .map(Storage::Bvh4),
             (Layout::Bvh8, Storage::Bvh8(mut w)) => w
-                .rebuild(&self.bvh, mesh, &collapse)
+                .rebuild(&self.bvh, mesh, &collapse, solved)
                 .is_ok()
                 .then_some(Storage::Bvh8(w)),
-            (Layout::Bvh8, _) => WideTriangles::new(&self.bvh, mesh, &collapse)
+            (Layout::Bvh8, _) => WideTriangles::new(&self.bvh, mesh, &collapse, solved)
                 .ok()
                 .map(Storage::Bvh8),
-            (Layout::Bvh8q, _) => QuantizedTriangles::new(&self.bvh, mesh, &collapse)
+            (Layout::Bvh8q, _) => QuantizedTriangles::new(&self.bvh, mesh, &collapse, solved)
                 .ok()
                 .map(Storage::Bvh8q),
         };

@@ -6,9 +6,10 @@
 //! of that ISA. A batch of rays enters that function once; a single-ray query enters it per ray
 //! (one predictable `match` and a call).
 
+use crate::bvh::collapse::{SolvedTable, collapse_into_with};
 use crate::bvh::{
     Bvh2, CollapseError, CollapseOptions, QuantizedNode, WideBvh, WideBvhStats, WideNodeRead,
-    collapse_into, quantize,
+    quantize,
 };
 use crate::intersect::{PackHit, PackKernel, PackRay, TrianglePack, Watertight};
 use crate::memory::reserve_huge;
@@ -32,11 +33,13 @@ pub(crate) struct WideTriangles<const W: usize, const P: usize> {
 }
 
 impl<const W: usize, const P: usize> WideTriangles<W, P> {
-    /// Collapses `bvh` (built over `mesh`'s triangles) and packs the leaves' triangles.
+    /// Collapses `bvh` (built over `mesh`'s triangles) and packs the leaves' triangles; with
+    /// the collapse's DP table when its builder `solved` it.
     pub(crate) fn new(
         bvh: &Bvh2,
         mesh: &TriangleMesh<'_>,
         options: &CollapseOptions,
+        solved: Option<SolvedTable<'_>>,
     ) -> Result<Self, CollapseError> {
         let mut wide = Self {
             tree: WideBvh {
@@ -47,7 +50,7 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
             },
             packs: Vec::new(),
         };
-        wide.rebuild(bvh, mesh, options)?;
+        wide.rebuild(bvh, mesh, options, solved)?;
         Ok(wide)
     }
 
@@ -58,13 +61,14 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
         bvh: &Bvh2,
         mesh: &TriangleMesh<'_>,
         options: &CollapseOptions,
+        solved: Option<SolvedTable<'_>>,
     ) -> Result<(), CollapseError> {
         let options = CollapseOptions {
             pack_width: P,
             ..*options
         };
         self.packs.clear();
-        collapse_into::<W>(bvh, &options, &mut self.tree)?;
+        collapse_into_with::<W>(bvh, &options, solved, &mut self.tree)?;
         let count = self.tree.pack_count();
         assert_eq!(
             self.tree.pack_prims.len(),
@@ -126,13 +130,15 @@ pub(crate) struct QuantizedTriangles<const W: usize, const P: usize> {
 }
 
 impl<const W: usize, const P: usize> QuantizedTriangles<W, P> {
-    /// Collapses `bvh`, packs the leaves' triangles and compresses the nodes.
+    /// Collapses `bvh` (with the DP table its builder `solved`, if any), packs the leaves'
+    /// triangles and compresses the nodes.
     pub(crate) fn new(
         bvh: &Bvh2,
         mesh: &TriangleMesh<'_>,
         options: &CollapseOptions,
+        solved: Option<SolvedTable<'_>>,
     ) -> Result<Self, CollapseError> {
-        let wide = WideTriangles::<W, P>::new(bvh, mesh, options)?;
+        let wide = WideTriangles::<W, P>::new(bvh, mesh, options, solved)?;
         let nodes = quantize(&wide.tree);
         let stats = WideBvhStats {
             node_bytes: std::mem::size_of_val(nodes.as_slice()),
@@ -788,7 +794,7 @@ mod tests {
             .collect();
         let bvh = build_bvh2(&boxes, &BuildOptions::default());
         let options = CollapseOptions::for_pack_width(4);
-        let wide = WideTriangles::<8, 4>::new(&bvh, &mesh, &options).unwrap();
+        let wide = WideTriangles::<8, 4>::new(&bvh, &mesh, &options, None).unwrap();
         let check = |rays: &[Ray], closest: &[Hit], any: &[Hit], what: &str| {
             for ((ray, c), a) in rays.iter().zip(closest).zip(any) {
                 assert_eq!(c.is_hit(), a.is_hit(), "{what}: {ray:?}");

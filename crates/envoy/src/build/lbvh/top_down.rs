@@ -22,28 +22,40 @@
 //! buffers, which are then copied into place with their child indices offset. The threshold
 //! changes the work split, never the tree. On one thread the whole tree is built straight into
 //! the output, with no copy.
+//!
+//! **The wide collapse's DP, on the way.** When the tree is to be collapsed into a wide layout
+//! ([`crate::bvh::collapse`]), the collapse's dynamic programme needs, at every binary node,
+//! the costs of its children: exactly what this pass has in hand when it closes a node. So the
+//! pass takes the DP's step there too ([`CollapseDp`]) and writes each node's split decision
+//! beside it, and the collapse skips its own walk over the binary tree, which was most of its
+//! time (the same table, bit for bit: tested).
 
 use super::{INTERNAL, LbvhKey, LbvhTimings, PREFETCH, Sub, half_area, ms, prefetch};
+use crate::bvh::collapse::{CollapseDp, Splits};
 use crate::bvh::{Bvh2, Bvh2Node};
 use envoy_math::Aabb;
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// The LBVH top-down pass's reusable buffers.
 #[derive(Default)]
 pub(crate) struct TopDownScratch {
     /// One node buffer per parallel subtree.
     parts: Vec<Vec<Bvh2Node>>,
+    /// The collapse DP's entries of those nodes, when the pass solves it.
+    part_tables: Vec<Vec<Splits>>,
 }
 
 impl TopDownScratch {
     /// Bytes these buffers hold (their capacities).
     pub(crate) fn held_bytes(&self) -> usize {
-        self.parts
-            .iter()
-            .map(crate::memory::capacity_bytes)
-            .sum::<usize>()
-            + crate::memory::capacity_bytes(&self.parts)
+        nested_bytes(&self.parts) + nested_bytes(&self.part_tables)
     }
+}
+
+/// Bytes the vectors `v` hold, and `v` itself (capacities).
+fn nested_bytes<T>(v: &Vec<Vec<T>>) -> usize {
+    v.iter().map(crate::memory::capacity_bytes).sum::<usize>() + crate::memory::capacity_bytes(v)
 }
 
 /// Costs and limits of the collapse decision.
@@ -54,10 +66,21 @@ struct Collapse {
 }
 
 /// The serial recursion over one contiguous range of sorted keys.
-struct Subtree<'a, K> {
+struct Subtree<'a, K, D> {
     keys: &'a [K],
     boxes: &'a [Aabb],
     collapse: &'a Collapse,
+    dp: &'a D,
+}
+
+/// A finished subtree: the binary tree's record of it and the wide collapse's.
+#[derive(Clone, Copy)]
+struct Done<S> {
+    sub: Sub,
+    /// Its answer in the collapse DP.
+    dp: S,
+    /// Its DP table entry (0 for a leaf).
+    split: u64,
 }
 
 /// Where a node of the serially split top of the tree points.
@@ -126,12 +149,64 @@ fn prefetch_write<T>(p: *const T) {
     let _ = p;
 }
 
+/// The nodes a pass writes and, in lockstep when it solves the collapse DP (`active`), their
+/// DP table entries.
+struct Output<'a> {
+    nodes: &'a mut Vec<Bvh2Node>,
+    table: &'a mut Vec<Splits>,
+    active: bool,
+}
+
+impl Output<'_> {
+    #[inline(always)]
+    fn len(&self) -> usize {
+        self.nodes.len()
+    }
+
+    /// Appends `count` placeholder nodes (filled when their parent closes).
+    #[inline(always)]
+    fn push_empty(&mut self, count: usize) {
+        for _ in 0..count {
+            self.nodes.push(Bvh2Node::internal(Aabb::EMPTY, 0));
+            if self.active {
+                self.table.push(AtomicU64::new(0));
+            }
+        }
+    }
+
+    /// Makes room for `count` placeholder nodes at once.
+    fn grow(&mut self, count: usize) {
+        let len = self.nodes.len() + count;
+        self.nodes.resize(len, Bvh2Node::internal(Aabb::EMPTY, 0));
+        if self.active {
+            self.table.resize_with(len, || AtomicU64::new(0));
+        }
+    }
+
+    #[inline(always)]
+    fn truncate(&mut self, len: usize) {
+        self.nodes.truncate(len);
+        if self.active {
+            self.table.truncate(len);
+        }
+    }
+
+    /// Writes node `i` and its table entry.
+    #[inline(always)]
+    fn set<S>(&mut self, i: usize, done: &Done<S>, lo: usize) {
+        self.nodes[i] = node_of(&done.sub, lo);
+        if self.active {
+            *self.table[i].get_mut() = done.split;
+        }
+    }
+}
+
 /// A node of the scan whose left child is finished and whose right child is being built.
-struct Open<K> {
+struct Open<K, S> {
     /// The xor of the keys either side of the node's split (larger: higher in the tree).
     x: K,
     /// The finished left child.
-    left: Sub,
+    left: Done<S>,
     /// The node's first key.
     lo: usize,
     /// Where the node's subtree began in the output (its left child's first pair).
@@ -140,7 +215,7 @@ struct Open<K> {
     slot: usize,
 }
 
-impl<K: LbvhKey> Subtree<'_, K> {
+impl<K: LbvhKey, D: CollapseDp> Subtree<'_, K, D> {
     /// Builds the subtree over keys `[lo, hi]` (a whole subtree of the radix tree), pushing its
     /// children pairs onto `out` and the primitive ids of its leaves into `ids` (`ids[0]` is
     /// key `id0`'s). Returns the subtree's root, whose tag names a child index within `out`
@@ -152,18 +227,20 @@ impl<K: LbvhKey> Subtree<'_, K> {
     /// of the nodes still open on the right. Before the boundary between keys `k` and `k + 1`
     /// is opened as a node, every open node whose xor is smaller is closed (it sits below),
     /// with the subtree finished so far as its right child; what remains is the new node's
-    /// left child. Closing a node is the post-order step: bounds, cost, collapse.
+    /// left child. Closing a node is the post-order step: bounds, cost, collapse (and the
+    /// wide collapse's DP step).
     fn build(
         &self,
         lo: usize,
         hi: usize,
-        out: &mut Vec<Bvh2Node>,
+        out: &mut Output<'_>,
         ids: &mut [u32],
         id0: usize,
-    ) -> Sub {
+    ) -> Done<D::Solved> {
         let keys = self.keys;
         let c = self.collapse;
-        let mut stack: Vec<Open<K>> = Vec::with_capacity(super::super::MAX_TREE_DEPTH as usize);
+        let mut stack: Vec<Open<K, D::Solved>> =
+            Vec::with_capacity(super::super::MAX_TREE_DEPTH as usize);
         let mut k = lo;
         let (mut cur, mut cur_lo, mut cur_start) = (self.leaf(k, ids, id0), k, out.len());
         loop {
@@ -178,26 +255,35 @@ impl<K: LbvhKey> Subtree<'_, K> {
                     break;
                 }
                 let top = stack.pop().expect("checked above");
-                let bounds = top.left.bounds.union_finite(cur.bounds);
+                let bounds = top.left.sub.bounds.union_finite(cur.sub.bounds);
                 let area = half_area(&bounds);
                 let count = (k - top.lo + 1) as u32;
-                let split_cost = c.c_trav * area + top.left.cost + cur.cost;
+                let split_cost = c.c_trav * area + top.left.sub.cost + cur.sub.cost;
                 let leaf_cost = c.c_isect * area * count as f32;
                 if count <= c.max_leaf && leaf_cost <= split_cost {
                     // The whole subtree becomes one leaf: drop every pair written below it.
                     out.truncate(top.start);
-                    cur = Sub {
-                        bounds,
-                        cost: leaf_cost,
-                        tag: count,
+                    cur = Done {
+                        sub: Sub {
+                            bounds,
+                            cost: leaf_cost,
+                            tag: count,
+                        },
+                        dp: self.dp.leaf(area, count),
+                        split: 0,
                     };
                 } else {
-                    out[top.slot] = node_of(&top.left, top.lo);
-                    out[top.slot + 1] = node_of(&cur, cur_lo);
-                    cur = Sub {
-                        bounds,
-                        cost: split_cost,
-                        tag: INTERNAL | top.slot as u32,
+                    out.set(top.slot, &top.left, top.lo);
+                    out.set(top.slot + 1, &cur, cur_lo);
+                    let (dp, split) = self.dp.internal(area, &top.left.dp, &cur.dp);
+                    cur = Done {
+                        sub: Sub {
+                            bounds,
+                            cost: split_cost,
+                            tag: INTERNAL | top.slot as u32,
+                        },
+                        dp,
+                        split,
                     };
                 }
                 (cur_lo, cur_start) = (top.lo, top.start);
@@ -208,10 +294,9 @@ impl<K: LbvhKey> Subtree<'_, K> {
             let slot = out.len();
             // The output is written in one forward sweep (with small rewinds): ask for its
             // lines ahead, for writing.
-            prefetch_write(out.as_ptr().wrapping_add(slot + WRITE_AHEAD));
+            prefetch_write(out.nodes.as_ptr().wrapping_add(slot + WRITE_AHEAD));
             // The pair's place, filled when the node closes.
-            out.push(Bvh2Node::internal(Aabb::EMPTY, 0));
-            out.push(Bvh2Node::internal(Aabb::EMPTY, 0));
+            out.push_empty(2);
             stack.push(Open {
                 x,
                 left: cur,
@@ -227,17 +312,22 @@ impl<K: LbvhKey> Subtree<'_, K> {
     /// The leaf over key `k`: writes its primitive id and asks for a box further along the
     /// curve, whose line will be wanted soon.
     #[inline(always)]
-    fn leaf(&self, k: usize, ids: &mut [u32], id0: usize) -> Sub {
+    fn leaf(&self, k: usize, ids: &mut [u32], id0: usize) -> Done<D::Solved> {
         let id = self.keys[k].id();
         ids[k - id0] = id;
         if let Some(next) = self.keys.get(k + PREFETCH) {
             prefetch(&self.boxes[next.id() as usize]);
         }
         let b = self.boxes[id as usize];
-        Sub {
-            bounds: b,
-            cost: self.collapse.c_isect * half_area(&b),
-            tag: 1,
+        let area = half_area(&b);
+        Done {
+            sub: Sub {
+                bounds: b,
+                cost: self.collapse.c_isect * area,
+                tag: 1,
+            },
+            dp: self.dp.leaf(area, 1),
+            split: 0,
         }
     }
 }
@@ -285,8 +375,8 @@ struct Part {
 
 /// A finished part: its root and its place in the output.
 #[derive(Clone, Copy)]
-struct PartOut {
-    root: Sub,
+struct PartOut<S> {
+    root: Done<S>,
     /// The part's first node in the output.
     offset: usize,
     /// Its number of nodes.
@@ -296,18 +386,17 @@ struct PartOut {
 /// Builds `parts` (consecutive, in key order) one after the other onto `out`, leaving room for
 /// the top nodes' pairs that come between them; `ids` holds the primitive ids from key `id0`
 /// on. Returns each part's root and first node, both as indices within `out`.
-fn build_group<K: LbvhKey>(
-    whole: &Subtree<'_, K>,
+fn build_group<K: LbvhKey, D: CollapseDp>(
+    whole: &Subtree<'_, K, D>,
     parts: &[Part],
-    out: &mut Vec<Bvh2Node>,
+    out: &mut Output<'_>,
     ids: &mut [u32],
     id0: usize,
-) -> Vec<PartOut> {
+) -> Vec<PartOut<D::Solved>> {
     let mut done = Vec::with_capacity(parts.len());
     for (i, p) in parts.iter().enumerate() {
         if i > 0 {
-            let room = 2 * (p.tops_before - parts[i - 1].tops_before);
-            out.resize(out.len() + room, Bvh2Node::internal(Aabb::EMPTY, 0));
+            out.grow(2 * (p.tops_before - parts[i - 1].tops_before));
         }
         let offset = out.len();
         let root = whole.build(p.lo, p.hi, out, ids, id0);
@@ -319,7 +408,8 @@ fn build_group<K: LbvhKey>(
 
 /// Builds the tree over the sorted, distinct `keys` (at least 2) into `out`, recording the
 /// pass in `timings.tree_ms` (tree, bounds and collapse together) and the copy of the other
-/// threads' parts into place in `timings.collapse_ms`.
+/// threads' parts into place in `timings.collapse_ms`. When `dp` is active, `table` receives
+/// the wide collapse's DP entry of every node of `out` (by node index).
 ///
 /// The parts are dealt to one group per thread (consecutive parts, equal key counts). Group 0
 /// starts the output, so it builds straight into it; the others build into their own buffers,
@@ -327,14 +417,16 @@ fn build_group<K: LbvhKey>(
 /// place between the parts (top nodes hold more primitives than a leaf may, so they never
 /// collapse), which is left free and filled last.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn build<K: LbvhKey>(
+pub(super) fn build<K: LbvhKey, D: CollapseDp>(
     keys: &[K],
     boxes: &[Aabb],
     max_leaf: u32,
     c_trav: f32,
     c_isect: f32,
+    dp: &D,
     scratch: &mut TopDownScratch,
     out: &mut Bvh2,
+    table: &mut Vec<Splits>,
     timings: &mut LbvhTimings,
 ) {
     let n = keys.len();
@@ -347,6 +439,7 @@ pub(super) fn build<K: LbvhKey>(
         keys,
         boxes,
         collapse: &collapse,
+        dp,
     };
     let t = std::time::Instant::now();
     let threads = rayon::current_num_threads();
@@ -377,7 +470,9 @@ pub(super) fn build<K: LbvhKey>(
     let groups = cuts.len() - 1;
     // Buffers for groups 1.. (index 0 unused: group 0 builds in place).
     scratch.parts.resize_with(groups, Vec::new);
+    scratch.part_tables.resize_with(groups, Vec::new);
     let other_bufs = &mut scratch.parts[1..];
+    let other_tables = &mut scratch.part_tables[1..];
     let mut id_slices = Vec::with_capacity(groups);
     let mut rest = &mut out.prim_indices[..n];
     for g in 0..groups {
@@ -390,21 +485,41 @@ pub(super) fn build<K: LbvhKey>(
     let first_ids = id_slices.next().expect("at least one group");
     let nodes = &mut out.nodes;
     nodes.clear();
+    table.clear();
     super::reserve_fresh(nodes, 2 * n);
+    if D::ACTIVE {
+        super::reserve_fresh(table, 2 * n);
+    }
+    let mut first_out = Output {
+        nodes,
+        table,
+        active: D::ACTIVE,
+    };
     // The root's place.
-    nodes.push(Bvh2Node::internal(Aabb::EMPTY, 0));
+    first_out.push_empty(1);
     let (first_done, other_done) = rayon::join(
-        || build_group(&whole, &parts[..cuts[1]], nodes, first_ids, 0),
+        || build_group(&whole, &parts[..cuts[1]], &mut first_out, first_ids, 0),
         || {
             other_bufs[..groups - 1]
                 .par_iter_mut()
+                .zip(other_tables[..groups - 1].par_iter_mut())
                 .zip(id_slices.collect::<Vec<_>>())
                 .enumerate()
-                .map(|(g, (buf, ids))| {
+                .map(|(g, ((buf, tbuf), ids))| {
                     let group = &parts[cuts[g + 1]..cuts[g + 2]];
+                    let len = 2 * (group[group.len() - 1].hi + 1 - group[0].lo);
                     buf.clear();
-                    super::reserve_fresh(buf, 2 * (group[group.len() - 1].hi + 1 - group[0].lo));
-                    build_group(&whole, group, buf, ids, group[0].lo)
+                    tbuf.clear();
+                    super::reserve_fresh(buf, len);
+                    if D::ACTIVE {
+                        super::reserve_fresh(tbuf, len);
+                    }
+                    let mut out = Output {
+                        nodes: buf,
+                        table: tbuf,
+                        active: D::ACTIVE,
+                    };
+                    build_group(&whole, group, &mut out, ids, group[0].lo)
                 })
                 .collect::<Vec<_>>()
         },
@@ -416,31 +531,37 @@ pub(super) fn build<K: LbvhKey>(
     let mut done = first_done;
     for (g, group_done) in other_done.into_iter().enumerate() {
         let (prev, next) = (&parts[cuts[g + 1] - 1], &parts[cuts[g + 1]]);
-        let room = 2 * (next.tops_before - prev.tops_before);
-        nodes.resize(nodes.len() + room, Bvh2Node::internal(Aabb::EMPTY, 0));
-        let base = nodes.len();
+        first_out.grow(2 * (next.tops_before - prev.tops_before));
+        let base = first_out.len();
         let buf = &other_bufs[g];
-        nodes.par_extend(buf.par_iter().with_min_len(1 << 12).map(|n| {
-            let mut n = *n;
-            if n.count == 0 {
-                n.first += base as u32;
-            }
-            n
-        }));
+        first_out
+            .nodes
+            .par_extend(buf.par_iter().with_min_len(1 << 12).map(|n| {
+                let mut n = *n;
+                if n.count == 0 {
+                    n.first += base as u32;
+                }
+                n
+            }));
+        if D::ACTIVE {
+            first_out.table.par_extend(
+                other_tables[g]
+                    .par_iter()
+                    .with_min_len(1 << 12)
+                    .map(|s| AtomicU64::new(s.load(Ordering::Relaxed))),
+            );
+        }
         done.extend(group_done.into_iter().map(|mut d| {
             d.offset += base;
-            if d.root.tag & INTERNAL != 0 {
-                d.root.tag += base as u32;
+            if d.root.sub.tag & INTERNAL != 0 {
+                d.root.sub.tag += base as u32;
             }
             d
         }));
     }
     // What is left after the last part: room for the top pairs that come later.
     let last = &parts[parts.len() - 1];
-    nodes.resize(
-        nodes.len() + 2 * (tops.len() - last.tops_before),
-        Bvh2Node::internal(Aabb::EMPTY, 0),
-    );
+    first_out.grow(2 * (tops.len() - last.tops_before));
     timings.collapse_ms = ms(t);
 
     let t = std::time::Instant::now();
@@ -449,30 +570,32 @@ pub(super) fn build<K: LbvhKey>(
         parts: &parts,
         done: &done,
         collapse: &collapse,
+        dp,
     };
-    let root_sub = top.join(root, nodes);
-    nodes[0] = node_of(&root_sub, 0);
+    let root = top.join(root, &mut first_out);
+    first_out.set(0, &root, 0);
     timings.tree_ms += ms(t);
 }
 
 /// The top of the tree, joined over its finished parts.
-struct Top<'a> {
+struct Top<'a, D: CollapseDp> {
     tops: &'a [TopNode],
     parts: &'a [Part],
-    done: &'a [PartOut],
+    done: &'a [PartOut<D::Solved>],
     collapse: &'a Collapse,
+    dp: &'a D,
 }
 
-impl Top<'_> {
+impl<D: CollapseDp> Top<'_, D> {
     /// Joins the top node `c` from its children and writes its pair; returns its subtree.
-    fn join(&self, c: Child, nodes: &mut [Bvh2Node]) -> Sub {
-        self.join_at(c, nodes).0
+    fn join(&self, c: Child, out: &mut Output<'_>) -> Done<D::Solved> {
+        self.join_at(c, out).0
     }
 
     /// [`Top::join`], also returning the subtree's first primitive and the output index just
     /// past its last part: a top node's pair goes right there after its left subtree (split
     /// order).
-    fn join_at(&self, c: Child, nodes: &mut [Bvh2Node]) -> (Sub, usize, usize) {
+    fn join_at(&self, c: Child, out: &mut Output<'_>) -> (Done<D::Solved>, usize, usize) {
         match c {
             Child::Part(p) => {
                 let d = &self.done[p];
@@ -480,18 +603,24 @@ impl Top<'_> {
             }
             Child::Top(t) => {
                 let node = &self.tops[t];
-                let (l, l_lo, slot) = self.join_at(node.left, nodes);
-                let (r, r_lo, end) = self.join_at(node.right, nodes);
+                let (l, l_lo, slot) = self.join_at(node.left, out);
+                let (r, r_lo, end) = self.join_at(node.right, out);
                 debug_assert_eq!(r_lo, node.gamma + 1);
                 debug_assert!(node.hi - node.lo + 1 > self.collapse.max_leaf as usize);
-                let bounds = l.bounds.union_finite(r.bounds);
-                let cost = self.collapse.c_trav * half_area(&bounds) + l.cost + r.cost;
-                nodes[slot] = node_of(&l, l_lo);
-                nodes[slot + 1] = node_of(&r, r_lo);
-                let s = Sub {
-                    bounds,
-                    cost,
-                    tag: INTERNAL | slot as u32,
+                let bounds = l.sub.bounds.union_finite(r.sub.bounds);
+                let area = half_area(&bounds);
+                let cost = self.collapse.c_trav * area + l.sub.cost + r.sub.cost;
+                out.set(slot, &l, l_lo);
+                out.set(slot + 1, &r, r_lo);
+                let (dp, split) = self.dp.internal(area, &l.dp, &r.dp);
+                let s = Done {
+                    sub: Sub {
+                        bounds,
+                        cost,
+                        tag: INTERNAL | slot as u32,
+                    },
+                    dp,
+                    split,
                 };
                 (s, node.lo, end)
             }

@@ -103,8 +103,9 @@ pub(crate) fn write_packs<const P: usize>(
     packs.spare_capacity_mut()[..count]
         .par_chunks_mut(PER_TASK)
         .zip(slots.par_chunks(P * PER_TASK))
-        .for_each(|(out, ids)| {
-            for (slot, ids) in out.iter_mut().zip(ids.chunks_exact(P)) {
+        .for_each(|(out, task_ids)| {
+            for (j, (slot, ids)) in out.iter_mut().zip(task_ids.chunks_exact(P)).enumerate() {
+                prefetch_triangles(mesh, task_ids, j, P);
                 let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
                 let mut tris = [[Vec3::ZERO; 3]; P];
                 for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
@@ -117,6 +118,31 @@ pub(crate) fn write_packs<const P: usize>(
     // `count` slots its chunk of `P` ids and wrote it (`write` initialises it); `count` is
     // within the capacity `reserve_huge` made.
     unsafe { packs.set_len(count) };
+}
+
+/// Asks for what writing pack `j` of `ids` (`p` ids a pack) will load a few packs later: the
+/// index triples of pack `j + 8`, and the vertex positions of pack `j + 4`, whose triples were
+/// asked for four packs ago. In leaf order the triangles are scattered over the mesh's arrays,
+/// and the loads stalled: on the 1M sphere (one thread, warm rebuild into BVH8) the packs took
+/// 17.4–18.5 ms without, 15.2–15.7 ms with (alternated runs).
+#[inline(always)]
+fn prefetch_triangles(mesh: &TriangleMesh<'_>, ids: &[u32], j: usize, p: usize) {
+    let (indices, positions) = (mesh.indices(), mesh.positions());
+    let pack = |k: usize| ids.get(k * p..(k + 1) * p).unwrap_or(&[]);
+    for &i in pack(j + 8) {
+        if let Some(t) = indices.get(i as usize) {
+            envoy_math::prefetch(t);
+        }
+    }
+    for &i in pack(j + 4) {
+        if let Some(t) = indices.get(i as usize) {
+            for &v in t {
+                if let Some(x) = positions.get(v as usize) {
+                    envoy_math::prefetch(x);
+                }
+            }
+        }
+    }
 }
 
 /// The compressed form of a [`WideTriangles`] (the `bvh8q` layout): the same tree and packs,

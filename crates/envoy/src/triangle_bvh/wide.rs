@@ -608,12 +608,7 @@ macro_rules! wide_dispatch {
                 /// # Safety
                 /// The CPU must support SSE4.2.
                 #[target_feature(enable = "sse4.2")]
-                unsafe fn sse42<
-                    N: WideNodeRead<$w>,
-                    const ANY: bool,
-                    C: Counters,
-                    const SORTED: bool,
-                >(
+                unsafe fn sse42<N: WideNodeRead<$w>, const ANY: bool, C: Counters>(
                     mode: BatchMode,
                     nodes: &[N],
                     packs: &[TrianglePack<$p>],
@@ -621,7 +616,7 @@ macro_rules! wide_dispatch {
                     hits: &mut [Hit],
                     counters: &mut C,
                 ) {
-                    query_chunk::<$box_sse, $pack_sse, $w, $p, ANY, N, C, SORTED>(
+                    query_chunk::<$box_sse, $pack_sse, $w, $p, ANY, N, C, false>(
                         mode, nodes, packs, rays, hits, counters,
                     )
                 }
@@ -679,41 +674,31 @@ macro_rules! wide_dispatch {
                 unsafe fn avx512_mode(tree_bytes: usize, rays: &[Ray]) -> BatchMode {
                     BatchMode::choose(tree_bytes, rays, <$box_avx2>::SORTS_IN_REGISTERS)
                 }
+                // The walk with the sorted step or without, as the mode says: each is its own
+                // instantiation, so neither carries the other's code.
+                macro_rules! walk {
+                    ($walk:ident, $mode:expr) => {{
+                        let mode = $mode;
+                        if mode == BatchMode::Sorted {
+                            $walk::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
+                        } else {
+                            $walk::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
+                        }
+                    }};
+                }
                 match isa.get() {
                     Isa::Sse42 => {
-                        let mode =
-                            BatchMode::choose(tree_bytes, rays, <$box_sse>::SORTS_IN_REGISTERS);
+                        // The SSE box lanes do not sort in registers: never the sorted mode.
+                        let mode = BatchMode::choose(tree_bytes, rays, false);
                         // SAFETY: an `AvailableIsa` is only made for a level the CPU has.
                         return unsafe {
-                            if mode == BatchMode::Sorted {
-                                sse42::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
-                            } else {
-                                sse42::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
-                            }
+                            sse42::<N, ANY, C>(mode, nodes, packs, rays, hits, counters)
                         };
                     }
-                    Isa::Avx2 => {
-                        // SAFETY: as above (AVX2 + FMA detected).
-                        return unsafe {
-                            let mode = avx2_mode(tree_bytes, rays);
-                            if mode == BatchMode::Sorted {
-                                avx2::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
-                            } else {
-                                avx2::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
-                            }
-                        };
-                    }
-                    Isa::Avx512 => {
-                        // SAFETY: as above (AVX-512 F/BW/DQ/VL, AVX2, FMA detected).
-                        return unsafe {
-                            let mode = avx512_mode(tree_bytes, rays);
-                            if mode == BatchMode::Sorted {
-                                avx512::<N, ANY, C, true>(mode, nodes, packs, rays, hits, counters)
-                            } else {
-                                avx512::<N, ANY, C, false>(mode, nodes, packs, rays, hits, counters)
-                            }
-                        };
-                    }
+                    // SAFETY: as above (AVX2 + FMA detected).
+                    Isa::Avx2 => return unsafe { walk!(avx2, avx2_mode(tree_bytes, rays)) },
+                    // SAFETY: as above (AVX-512 F/BW/DQ/VL, AVX2, FMA detected).
+                    Isa::Avx512 => return unsafe { walk!(avx512, avx512_mode(tree_bytes, rays)) },
                     Isa::Scalar => {}
                 }
             }

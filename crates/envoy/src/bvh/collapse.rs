@@ -150,7 +150,30 @@ pub fn collapse_into<const W: usize>(
     options: &CollapseOptions,
     out: &mut WideBvh<W>,
 ) -> Result<(), CollapseError> {
-    collapse_into_with(bvh, options, None, out)
+    collapse_into_with(bvh, options, None, out, &mut CollapseScratch::default())
+}
+
+/// The buffers a parallel collapse emits its parts into (see `emit_in_parts`), kept for the
+/// next collapse of a rebuilt tree: fresh ones are pages the kernel must clear first. Warm
+/// BVH8 rebuilds of the 1M sphere's LBVH on two threads (Zen 5, alternated runs, medians of
+/// 15): 48.8–51.0 ms with fresh buffers, 44.1–45.7 ms with these.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct CollapseScratch<const W: usize> {
+    parts: Vec<WideBvh<W>>,
+}
+
+impl<const W: usize> CollapseScratch<W> {
+    /// Bytes of the buffers that the last collapse filled: their lengths, since their
+    /// capacities are mostly untouched address space (each has room for the whole tree).
+    pub(crate) fn held_bytes(&self) -> usize {
+        self.parts
+            .iter()
+            .map(|b| {
+                std::mem::size_of_val(b.nodes.as_slice())
+                    + std::mem::size_of_val(b.pack_prims.as_slice())
+            })
+            .sum()
+    }
 }
 
 /// A DP table that a builder solved while it built the binary tree ([`CollapseDp`]), for the
@@ -188,6 +211,7 @@ pub(crate) fn collapse_into_with<const W: usize>(
     options: &CollapseOptions,
     solved: Option<SolvedTable<'_>>,
     out: &mut WideBvh<W>,
+    scratch: &mut CollapseScratch<W>,
 ) -> Result<(), CollapseError> {
     assert!((2..=8).contains(&W), "wide nodes have 2 to 8 slots");
     let p = options.pack_width.max(1);
@@ -235,7 +259,7 @@ pub(crate) fn collapse_into_with<const W: usize>(
     } else if bvh.nodes.len() < SERIAL_BELOW || rayon::current_num_threads() == 1 {
         Emitter::new(bvh, table, options, out, u32::MAX).internal(0, 0);
     } else {
-        emit_in_parts(bvh, table, options, out);
+        emit_in_parts(bvh, table, options, out, scratch);
     }
     Ok(())
 }
@@ -259,6 +283,7 @@ fn emit_in_parts<const W: usize>(
     table: &[Splits],
     options: &CollapseOptions,
     out: &mut WideBvh<W>,
+    scratch: &mut CollapseScratch<W>,
 ) {
     let p = out.pack_width;
     let fresh = || WideBvh::<W> {
@@ -277,21 +302,26 @@ fn emit_in_parts<const W: usize>(
     // pages: a vector per part would be too small for a huge page and fault in 4 KiB pages (on
     // the 2-core EPYC, about 2 µs each). Each has room for about the whole wide tree (a wide
     // node stands for up to W − 1 binary internal nodes; a buffer that needs more grows).
-    // Unused room is address space, not memory.
+    // Unused room is address space, not memory. They are the previous collapse's where there
+    // are (`scratch`).
     let room_nodes = bvh.nodes.len() / (W - 1) + 64;
     let room_prims = bvh.prim_indices.len() + (p - 1) * bvh.nodes.len().div_ceil(2) + 64;
     let per_fold = holes.len().div_ceil(2 * rayon::current_num_threads());
     // Per fold: its buffer, and for each part in it the part's index and ranges there.
     type Ranges = (usize, std::ops::Range<usize>, std::ops::Range<usize>);
+    let pool = std::sync::Mutex::new(std::mem::take(&mut scratch.parts));
     let folded: Vec<(WideBvh<W>, Vec<Ranges>)> = holes
         .par_iter()
         .enumerate()
         .with_min_len(per_fold)
         .fold(
             || {
-                let mut buf = fresh();
-                buf.nodes = crate::memory::huge_vec(room_nodes);
-                buf.pack_prims = crate::memory::huge_vec(room_prims);
+                // A poisoned lock (a panic elsewhere) only loses the reuse.
+                let old = pool.lock().ok().and_then(|mut p| p.pop());
+                let mut buf = old.unwrap_or_else(fresh);
+                buf.pack_width = p;
+                crate::memory::reserve_huge(&mut buf.nodes, room_nodes);
+                crate::memory::reserve_huge(&mut buf.pack_prims, room_prims);
                 (buf, Vec::new())
             },
             |(mut buf, mut parts), (k, h)| {
@@ -381,6 +411,8 @@ fn emit_in_parts<const W: usize>(
         },
         |a, _| a,
     );
+    // Kept, filled, for the next collapse (see `CollapseScratch::held_bytes`).
+    scratch.parts = bufs;
 }
 
 /// Where a stretch of the emitted layout comes from: one node or pack of the top tree, or a

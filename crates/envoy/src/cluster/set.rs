@@ -381,6 +381,7 @@ pub(crate) fn spliced(
             bounds: top.bounds,
         },
         packs,
+        scratch: Default::default(),
     })
 }
 

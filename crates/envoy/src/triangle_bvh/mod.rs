@@ -217,19 +217,23 @@ impl TriangleBvh {
 
     /// Bytes of every array this value keeps, where [`BvhStats::memory_bytes`] (from
     /// [`TriangleBvh::stats`]) counts only what queries read. This adds the binary tree that a
-    /// wide layout was collapsed from, the wide leaves' primitive ids, and the builder's working
-    /// buffers kept for [`TriangleBvh::rebuild`] (their capacities; see
-    /// [`TriangleBvh::release_build_memory`]). Arrays are counted by length, the working
-    /// buffers by capacity, so room reserved but never written (only address space) is left
-    /// out. A tree over clusters counts its traced form only.
+    /// wide layout was collapsed from, the wide leaves' primitive ids, and the working buffers
+    /// kept for [`TriangleBvh::rebuild`] (see [`TriangleBvh::release_build_memory`]): the
+    /// builder's, by capacity, and those a collapse on several threads emits its parts into, by
+    /// what they hold. Arrays are counted by length, so room reserved but never written (only
+    /// address space) is left out. A tree over clusters counts its traced form only.
     pub fn held_bytes(&self) -> usize {
         let tree = self.tree_bytes();
         let layout = self.layout_bytes();
         let extra = match &self.storage {
             // The binary layout's figure already holds the tree.
             Storage::Bvh2 { .. } => 0,
-            Storage::Bvh4(w) => tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()),
-            Storage::Bvh8(w) => tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()),
+            Storage::Bvh4(w) => {
+                tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()) + w.scratch.held_bytes()
+            }
+            Storage::Bvh8(w) => {
+                tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()) + w.scratch.held_bytes()
+            }
             Storage::Bvh8q(_) | Storage::Clustered(_) => tree,
         };
         layout + extra + self.scratch.held_bytes()
@@ -240,6 +244,11 @@ impl TriangleBvh {
     /// 69 MiB for the LBVH built on two threads (see [`TriangleBvh::held_bytes`]).
     pub fn release_build_memory(&mut self) {
         self.scratch = BuildScratch::default();
+        match &mut self.storage {
+            Storage::Bvh4(w) => w.scratch = Default::default(),
+            Storage::Bvh8(w) => w.scratch = Default::default(),
+            _ => {}
+        }
     }
 
     /// The binary tree the builder made (the wide layouts are collapsed from it). For a tree
@@ -619,6 +628,52 @@ mod tests {
                 for r in &rays {
                     assert_eq!(bvh.intersect(r), fresh.intersect(r), "{layout:?} {r:?}");
                     assert_eq!(bvh.occluded(r), fresh.occluded(r), "{layout:?} {r:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn wide_rebuilds_match_fresh_builds_on_any_thread_count() {
+        // The wide layouts' rebuilds reuse the collapse's part buffers (several threads) and
+        // the LBVH's solved DP table; the result must be a fresh build's, bit for bit, and
+        // the same on one thread as on three.
+        let meshes = [
+            sphere(60, 90),
+            sphere(100, 150),
+            sphere(8, 12),
+            sphere(60, 90),
+        ];
+        let wide = |b: &TriangleBvh| match &b.storage {
+            Storage::Bvh8(w) => (w.tree.nodes.clone(), vec![], w.tree.pack_prims.clone()),
+            Storage::Bvh4(w) => (vec![], w.tree.nodes.clone(), w.tree.pack_prims.clone()),
+            _ => panic!("not a wide layout"),
+        };
+        for builder in [Builder::Lbvh, Builder::Binned] {
+            for layout in [Layout::Bvh8, Layout::Bvh4] {
+                let opts = BuildOptions {
+                    layout,
+                    ..BuildOptions::with_builder(builder)
+                };
+                let pools = [1, 3].map(|t| {
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(t)
+                        .build()
+                        .unwrap()
+                });
+                let mut kept = pools
+                    .each_ref()
+                    .map(|p| p.install(|| TriangleBvh::build(&meshes[0], &opts)));
+                for m in &meshes {
+                    let mut fresh = Vec::new();
+                    for (pool, bvh) in pools.iter().zip(&mut kept) {
+                        pool.install(|| bvh.rebuild(m));
+                        let f = pool.install(|| TriangleBvh::build(m, &opts));
+                        let what = format!("{builder} {layout:?} {} tris", m.triangle_count());
+                        assert!(wide(bvh) == wide(&f), "{what}: rebuild vs fresh");
+                        fresh.push(wide(&f));
+                    }
+                    assert!(fresh[0] == fresh[1], "{builder} {layout:?}: 1 vs 3 threads");
                 }
             }
         }

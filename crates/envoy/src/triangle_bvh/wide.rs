@@ -6,7 +6,7 @@
 //! of that ISA. A batch of rays enters that function once; a single-ray query enters it per ray
 //! (one predictable `match` and a call).
 
-use crate::bvh::collapse::{SolvedTable, collapse_into_with};
+use crate::bvh::collapse::{CollapseScratch, SolvedTable, collapse_into_with};
 use crate::bvh::{
     Bvh2, CollapseError, CollapseOptions, QuantizedNode, WideBvh, WideBvhStats, WideNodeRead,
     quantize,
@@ -30,6 +30,8 @@ use rayon::prelude::*;
 pub(crate) struct WideTriangles<const W: usize, const P: usize> {
     pub(crate) tree: WideBvh<W>,
     pub(crate) packs: Vec<TrianglePack<P>>,
+    /// The collapse's buffers, kept for [`Self::rebuild`].
+    pub(crate) scratch: CollapseScratch<W>,
 }
 
 impl<const W: usize, const P: usize> WideTriangles<W, P> {
@@ -49,6 +51,7 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
                 bounds: bvh.bounds(),
             },
             packs: Vec::new(),
+            scratch: CollapseScratch::default(),
         };
         wide.rebuild(bvh, mesh, options, solved)?;
         Ok(wide)
@@ -68,7 +71,7 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
             ..*options
         };
         self.packs.clear();
-        collapse_into_with::<W>(bvh, &options, solved, &mut self.tree)?;
+        collapse_into_with::<W>(bvh, &options, solved, &mut self.tree, &mut self.scratch)?;
         let count = self.tree.pack_count();
         assert_eq!(
             self.tree.pack_prims.len(),

@@ -107,6 +107,38 @@ impl<const N: usize> TrianglePack<N> {
         pack
     }
 
+    /// The pack of the triangles `ids`, each fetched by `triangle`; the first `u32::MAX` id
+    /// ends the list (the lanes from there on are padding). [`TrianglePack::new`] without the
+    /// staging copy of the triangles: the wide layouts write every pack of a build through it.
+    #[inline(always)]
+    pub(crate) fn gather(ids: &[u32; N], triangle: impl Fn(u32) -> [Vec3; 3]) -> Self {
+        let mut pack = Self {
+            v0: [[f32::NAN; N]; 3],
+            v1: [[f32::NAN; N]; 3],
+            v2: [[f32::NAN; N]; 3],
+            prim: [0; N],
+            len: 0,
+        };
+        for (lane, &id) in ids.iter().enumerate() {
+            if id == u32::MAX {
+                break;
+            }
+            let tri = triangle(id);
+            for (dst, v) in [
+                (&mut pack.v0, tri[0]),
+                (&mut pack.v1, tri[1]),
+                (&mut pack.v2, tri[2]),
+            ] {
+                dst[0][lane] = v.x;
+                dst[1][lane] = v.y;
+                dst[2][lane] = v.z;
+            }
+            pack.prim[lane] = id;
+            pack.len += 1;
+        }
+        pack
+    }
+
     /// Number of triangles held (the rest are padding).
     #[inline]
     pub fn len(&self) -> usize {
@@ -935,6 +967,34 @@ pub fn intersect_scalar_sequence<K: PackKernel>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn gathered_packs_equal_packs_made_from_copies() {
+        let tri = |i: u32| {
+            let f = i as f32;
+            [
+                Vec3::new(f, 0.0, 1.0),
+                Vec3::new(0.0, f, 2.0),
+                Vec3::new(1.0, 2.0, f),
+            ]
+        };
+        for ids in [
+            [3, 7, 9, 11],
+            [3, 7, u32::MAX, u32::MAX],
+            [u32::MAX; 4],
+            [5, u32::MAX, 8, 9],
+        ] {
+            let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
+            let tris: Vec<_> = ids[..n].iter().map(|&i| tri(i)).collect();
+            // Debug output, since the NaN padding never compares equal.
+            let made = format!("{:?}", TrianglePack::<4>::new(&tris, &ids[..n]));
+            assert_eq!(
+                format!("{:?}", TrianglePack::<4>::gather(&ids, tri)),
+                made,
+                "{ids:?}"
+            );
+        }
+    }
 
     fn tri(a: [f32; 3], b: [f32; 3], c: [f32; 3]) -> [Vec3; 3] {
         [a.into(), b.into(), c.into()]

@@ -109,12 +109,8 @@ pub(crate) fn write_packs<const P: usize>(
         .for_each(|(out, task_ids)| {
             for (j, (slot, ids)) in out.iter_mut().zip(task_ids.chunks_exact(P)).enumerate() {
                 prefetch_triangles(mesh, task_ids, j, P);
-                let n = ids.iter().take_while(|&&i| i != u32::MAX).count();
-                let mut tris = [[Vec3::ZERO; 3]; P];
-                for (t, &i) in tris.iter_mut().zip(&ids[..n]) {
-                    *t = mesh.triangle(i as usize);
-                }
-                slot.write(TrianglePack::new(&tris[..n], &ids[..n]));
+                let ids: &[u32; P] = ids.try_into().expect("chunks of P ids");
+                slot.write(TrianglePack::gather(ids, |i| mesh.triangle(i as usize)));
             }
         });
     // SAFETY: `slots` holds exactly `count · P` ids, so the zip above gave every one of the

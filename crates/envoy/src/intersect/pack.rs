@@ -85,24 +85,9 @@ impl<const N: usize> TrianglePack<N> {
             tris.len(),
             ids.len()
         );
-        let mut pack = Self {
-            v0: [[f32::NAN; N]; 3],
-            v1: [[f32::NAN; N]; 3],
-            v2: [[f32::NAN; N]; 3],
-            prim: [0; N],
-            len: tris.len() as u32,
-        };
-        for (i, (tri, &id)) in tris.iter().zip(ids).enumerate() {
-            for (dst, v) in [
-                (&mut pack.v0, tri[0]),
-                (&mut pack.v1, tri[1]),
-                (&mut pack.v2, tri[2]),
-            ] {
-                dst[0][i] = v.x;
-                dst[1][i] = v.y;
-                dst[2][i] = v.z;
-            }
-            pack.prim[i] = id;
+        let mut pack = Self::padding();
+        for (lane, (&tri, &id)) in tris.iter().zip(ids).enumerate() {
+            pack.set_lane(lane, tri, id);
         }
         pack
     }
@@ -112,31 +97,42 @@ impl<const N: usize> TrianglePack<N> {
     /// staging copy of the triangles: the wide layouts write every pack of a build through it.
     #[inline(always)]
     pub(crate) fn gather(ids: &[u32; N], triangle: impl Fn(u32) -> [Vec3; 3]) -> Self {
-        let mut pack = Self {
+        let mut pack = Self::padding();
+        for (lane, &id) in ids.iter().enumerate() {
+            if id == u32::MAX {
+                break;
+            }
+            pack.set_lane(lane, triangle(id), id);
+        }
+        pack
+    }
+
+    /// A pack of padding lanes only.
+    #[inline(always)]
+    fn padding() -> Self {
+        Self {
             v0: [[f32::NAN; N]; 3],
             v1: [[f32::NAN; N]; 3],
             v2: [[f32::NAN; N]; 3],
             prim: [0; N],
             len: 0,
-        };
-        for (lane, &id) in ids.iter().enumerate() {
-            if id == u32::MAX {
-                break;
-            }
-            let tri = triangle(id);
-            for (dst, v) in [
-                (&mut pack.v0, tri[0]),
-                (&mut pack.v1, tri[1]),
-                (&mut pack.v2, tri[2]),
-            ] {
-                dst[0][lane] = v.x;
-                dst[1][lane] = v.y;
-                dst[2][lane] = v.z;
-            }
-            pack.prim[lane] = id;
-            pack.len += 1;
         }
-        pack
+    }
+
+    /// Puts triangle `tri` with id `id` in `lane`, the first lane past the held ones.
+    #[inline(always)]
+    fn set_lane(&mut self, lane: usize, tri: [Vec3; 3], id: u32) {
+        for (dst, v) in [
+            (&mut self.v0, tri[0]),
+            (&mut self.v1, tri[1]),
+            (&mut self.v2, tri[2]),
+        ] {
+            dst[0][lane] = v.x;
+            dst[1][lane] = v.y;
+            dst[2][lane] = v.z;
+        }
+        self.prim[lane] = id;
+        self.len = lane as u32 + 1;
     }
 
     /// Number of triangles held (the rest are padding).

@@ -222,10 +222,7 @@ pub trait Float: Lane + Debug + PartialEq {
         largest_on_top: bool,
     ) -> usize {
         let w = Self::WIDTH;
-        assert!(
-            payload.len() >= w && refs.len() >= w && dists.len() >= w,
-            "sort_to_stack_like needs {w} entries"
-        );
+        assert_stack_room(w, payload, refs, dists);
         let values = self.to_array();
         let values = values.as_ref();
         // Insertion sort of the set lanes' keys, largest first, so that the smallest key
@@ -251,6 +248,16 @@ pub trait Float: Lane + Debug + PartialEq {
         }
         n
     }
+}
+
+/// Panics unless `payload`, `refs` and `dists` each hold `width` entries, the most that
+/// [`Float::sort_to_stack_like`] reads or writes.
+#[inline(always)]
+pub(crate) fn assert_stack_room<R, D>(width: usize, payload: &[u32], refs: &[R], dists: &[D]) {
+    assert!(
+        payload.len() >= width && refs.len() >= width && dists.len() >= width,
+        "sort_to_stack_like needs {width} entries"
+    );
 }
 
 /// The ordering key of lane `lane` (of `width`) holding `value` in

@@ -594,10 +594,7 @@ impl Float for F32x8Avx {
         dists: &mut [MaybeUninit<f32>],
         largest_on_top: bool,
     ) -> usize {
-        assert!(
-            payload.len() >= 8 && refs.len() >= 8 && dists.len() >= 8,
-            "sort_to_stack_like needs 8 entries"
-        );
+        crate::simd::assert_stack_room(8, payload, refs, dists);
         // SAFETY: `self` exists, so AVX2 was checked (the type's SAFETY note); the three
         // slices hold at least 8 `u32` / `f32` (asserted), which the unaligned loads and
         // stores read and write, and `MaybeUninit` may be written with any bits.

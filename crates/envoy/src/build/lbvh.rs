@@ -286,13 +286,13 @@ pub(crate) struct LbvhScratch {
     rank: Vec<u32>,
     /// The top-down pass's buffers.
     top_down: top_down::TopDownScratch,
-    /// The wide collapse that the next build should solve as it goes ([`CollapseDp`]): its
-    /// width and options. Only the top-down pass can.
-    pub(crate) collapse_request: Option<(usize, CollapseOptions)>,
+    /// The wide collapse (width and options) whose DP this build solves as it goes, in the
+    /// top-down pass; set by the caller for one build only (see `build::build_tree`).
+    pub(crate) collapse: Option<(usize, CollapseOptions)>,
     /// The collapse DP table of the last build, by node index, when it solved one.
     collapse_table: Vec<Splits>,
-    /// Whether `collapse_table` belongs to the tree last built, for `collapse_request`.
-    pub(crate) collapse_solved: bool,
+    /// What `collapse_table` was solved for, when it belongs to the tree last built.
+    pub(crate) collapse_solved: Option<(usize, CollapseOptions)>,
 }
 
 impl LbvhScratch {
@@ -314,14 +314,11 @@ impl LbvhScratch {
 
     /// The collapse DP table that the last build solved, if it solved one.
     pub(crate) fn solved_collapse(&self) -> Option<SolvedTable<'_>> {
-        match self.collapse_request {
-            Some((width, options)) if self.collapse_solved => Some(SolvedTable {
-                width,
-                options,
-                table: &self.collapse_table,
-            }),
-            _ => None,
-        }
+        self.collapse_solved.map(|(width, options)| SolvedTable {
+            width,
+            options,
+            table: &self.collapse_table,
+        })
     }
 }
 
@@ -452,26 +449,26 @@ fn build_with<K: LbvhKey>(
         let (td, table) = (&mut scratch.top_down, &mut scratch.collapse_table);
         let t = &mut timings;
         // The pass solves the wide collapse's DP too when asked, for the widths there are.
-        scratch.collapse_solved = match scratch.collapse_request {
+        scratch.collapse_solved = match scratch.collapse {
             Some((8, o)) => {
                 let dp = Dp::<8>::new(&o);
                 top_down::build(
                     keys, boxes, max_leaf, c_trav, c_isect, &dp, td, out, table, t,
                 );
-                true
+                scratch.collapse
             }
             Some((4, o)) => {
                 let dp = Dp::<4>::new(&o);
                 top_down::build(
                     keys, boxes, max_leaf, c_trav, c_isect, &dp, td, out, table, t,
                 );
-                true
+                scratch.collapse
             }
             _ => {
                 top_down::build(
                     keys, boxes, max_leaf, c_trav, c_isect, &NoDp, td, out, table, t,
                 );
-                false
+                None
             }
         };
         return timings;
@@ -1163,6 +1160,41 @@ mod tests {
     #[test]
     fn one_and_two_threads_give_the_same_tree() {
         assert_same_tree_on_one_and_two_threads(&random_boxes(100_000, 3), Builder::Lbvh);
+    }
+
+    #[test]
+    fn only_a_tree_left_as_the_lbvh_built_it_gets_a_solved_collapse_table() {
+        // The TRBVH restructures an LBVH tree and the reinsertion optimiser moves nodes, so
+        // neither may hand on a table solved during the LBVH's pass; nor may a later build.
+        use crate::build::BuildScratch;
+        use crate::bvh::collapse::CollapseOptions;
+        use crate::optimize::Reinsertion;
+        let boxes = random_boxes(20_000, 21);
+        let lbvh = BuildOptions::with_builder(Builder::Lbvh);
+        let cases = [
+            (lbvh, true),
+            (BuildOptions::with_builder(Builder::Trbvh), false),
+            (BuildOptions::with_builder(Builder::Binned), false),
+            (
+                BuildOptions {
+                    optimize: Some(Reinsertion::default()),
+                    ..lbvh
+                },
+                false,
+            ),
+        ];
+        let mut scratch = BuildScratch::default();
+        scratch.request_collapse(Some((8, CollapseOptions::for_pack_width(4))));
+        let mut tree = Bvh2::empty();
+        for (opts, solved) in cases {
+            super::super::build_bvh2_into(&boxes, &opts, &mut scratch, &mut tree);
+            assert_eq!(
+                scratch.solved_collapse().is_some(),
+                solved,
+                "{}",
+                opts.builder
+            );
+        }
     }
 
     #[test]

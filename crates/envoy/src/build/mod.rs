@@ -213,6 +213,8 @@ pub struct BuildScratch {
     lbvh: lbvh::LbvhScratch,
     binned: binned::BinnedScratch,
     trbvh: trbvh::TrbvhScratch,
+    /// The wide collapse (width and options) the builds are asked to solve as they go.
+    collapse_request: Option<(usize, CollapseOptions)>,
 }
 
 impl BuildScratch {
@@ -220,8 +222,7 @@ impl BuildScratch {
     /// `options` as they build, where the builder can (the LBVH's top-down pass), or not to
     /// (`None`). See [`BuildScratch::solved_collapse`].
     pub(crate) fn request_collapse(&mut self, request: Option<(usize, CollapseOptions)>) {
-        self.lbvh.collapse_request = request;
-        self.lbvh.collapse_solved = false;
+        self.collapse_request = request;
     }
 
     /// The collapse DP table of the tree last built, when its build solved the requested one.
@@ -372,10 +373,7 @@ fn build_trbvh(
         ..*options
     };
     let mut lbvh = std::mem::take(&mut scratch.trbvh.input);
-    // Treelets change the LBVH tree, so a collapse DP solved on it would be stale.
-    let request = scratch.lbvh.collapse_request.take();
     build_lbvh(boxes, all_valid, &fine, scratch, &mut lbvh);
-    scratch.lbvh.collapse_request = request;
     if lbvh.is_empty() {
         out.nodes.clear();
         out.prim_indices.clear();
@@ -440,12 +438,11 @@ pub(crate) fn build_bvh2_into_checked(
     out: &mut Bvh2,
 ) -> usize {
     let options = options.clamped();
-    scratch.lbvh.collapse_solved = false;
+    // The table solved with the previous tree is not this one's.
+    scratch.lbvh.collapse_solved = None;
     let distinct = build_tree(boxes, all_valid, triangles, &options, scratch, out);
     if let Some(settings) = &options.optimize {
         crate::optimize::reinsertion::optimize(out, &options, settings);
-        // The tree changed since its DP table was solved.
-        scratch.lbvh.collapse_solved = false;
     }
     distinct
 }
@@ -464,7 +461,14 @@ fn build_tree(
     match options.builder {
         // These check the boxes themselves, in the same pass as their centre bounds.
         Builder::Lbvh => {
+            // The pass solves the requested collapse's DP only for a tree that stays as it
+            // builds it (the reinsertion optimiser changes it), and only here: the builders
+            // that start from an LBVH tree (TRBVH) change it too.
+            scratch.lbvh.collapse = scratch
+                .collapse_request
+                .filter(|_| options.optimize.is_none());
             build_lbvh(boxes, all_valid, &options, scratch, out);
+            scratch.lbvh.collapse = None;
             return out.prim_indices.len();
         }
         Builder::Ploc => {

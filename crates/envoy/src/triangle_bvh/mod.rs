@@ -228,12 +228,8 @@ impl TriangleBvh {
         let extra = match &self.storage {
             // The binary layout's figure already holds the tree.
             Storage::Bvh2 { .. } => 0,
-            Storage::Bvh4(w) => {
-                tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()) + w.scratch.held_bytes()
-            }
-            Storage::Bvh8(w) => {
-                tree + std::mem::size_of_val(w.tree.pack_prims.as_slice()) + w.scratch.held_bytes()
-            }
+            Storage::Bvh4(w) => tree + w.kept_bytes(),
+            Storage::Bvh8(w) => tree + w.kept_bytes(),
             Storage::Bvh8q(_) | Storage::Clustered(_) => tree,
         };
         layout + extra + self.scratch.held_bytes()
@@ -245,8 +241,8 @@ impl TriangleBvh {
     pub fn release_build_memory(&mut self) {
         self.scratch = BuildScratch::default();
         match &mut self.storage {
-            Storage::Bvh4(w) => w.scratch = Default::default(),
-            Storage::Bvh8(w) => w.scratch = Default::default(),
+            Storage::Bvh4(w) => w.release_build_memory(),
+            Storage::Bvh8(w) => w.release_build_memory(),
             _ => {}
         }
     }

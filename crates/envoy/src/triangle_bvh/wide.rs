@@ -87,6 +87,17 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
         std::mem::size_of_val(self.tree.nodes.as_slice())
             + std::mem::size_of_val(self.packs.as_slice())
     }
+
+    /// Bytes kept beside what queries read: the leaves' primitive ids and the collapse's
+    /// buffers.
+    pub(crate) fn kept_bytes(&self) -> usize {
+        std::mem::size_of_val(self.tree.pack_prims.as_slice()) + self.scratch.held_bytes()
+    }
+
+    /// Frees the collapse's buffers kept for [`Self::rebuild`].
+    pub(crate) fn release_build_memory(&mut self) {
+        self.scratch = CollapseScratch::default();
+    }
 }
 
 /// Replaces `packs` with one pack per `P` ids of `slots` (each pack's ids first, then

@@ -7,7 +7,8 @@
 //! sweep over the bins scores every plane with the SAH
 //!
 //! ```text
-//!   cost(split) = C_trav + C_isect · (SA(L)·|L| + SA(R)·|R|) / SA(node),   cost(leaf) = C_isect · n.
+//!   cost(split) = C_trav + C_isect · (SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉) / SA(node),
+//!   cost(leaf)  = C_isect · ⌈n/P⌉,
 //! ```
 //!
 //! That makes each node O(n) with a small constant and no sorting. Parallelism comes from two
@@ -45,7 +46,7 @@
 
 use super::BuildOptions;
 use super::simd_box::{F4, SimdBox};
-use crate::bvh::{Bvh2, Bvh2Node};
+use crate::bvh::{Bvh2, Bvh2Node, SahCost};
 use envoy_math::{Aabb, Float, Lane, Mask};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -404,7 +405,7 @@ impl Bins {
 struct Split {
     axis: usize,
     bin: usize,
-    /// `SA(L)·|L| + SA(R)·|R|` in half-areas.
+    /// `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` in half-areas.
     weighted_area: f32,
     /// The two sides' boxes (exact: the union of their bins).
     left: SimdBox,
@@ -564,7 +565,7 @@ impl Context<'_> {
         let n = prims.len();
         let bounds = node.bounds.to_aabb();
         let split = if n > 1 && depth < self.options.max_depth {
-            exact_small_split(prims.boxes)
+            exact_small_split(prims.boxes, self.options.sah)
         } else {
             None
         };
@@ -619,7 +620,7 @@ impl Context<'_> {
         n > self.options.max_leaf_size as usize
             || (area > 0.0
                 && sah.traversal + sah.intersection * weighted_area / area
-                    < sah.intersection * n as f32)
+                    < sah.leaf_cost(n as u32))
     }
 
     /// The best binned SAH split, or `None` when a leaf is better (or the only choice).
@@ -648,7 +649,7 @@ impl Context<'_> {
             bins.clear(binner.count);
             bins.fill(boxes, &binner);
         }
-        let best = best_split(bins, binner.count);
+        let best = best_split(bins, binner.count, self.options.sah);
         let area = node.bounds.half_area();
         match best {
             Some(s) if area > 0.0 => self.split_beats_leaf(n, area, s.weighted_area).then_some(s),
@@ -666,7 +667,7 @@ impl Context<'_> {
 }
 
 /// The exact SAH split of a small node: which primitives go left, the two sides' boxes and
-/// `SA(L)·|L| + SA(R)·|R|` in half-areas.
+/// `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` in half-areas.
 struct SmallSplit {
     left_mask: u32,
     left: SimdBox,
@@ -674,11 +675,11 @@ struct SmallSplit {
     weighted_area: f32,
 }
 
-/// The least `SA(L)·|L| + SA(R)·|R|` over *every* division of 2 to [`EXACT_SPLIT_UP_TO`]
+/// The least `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` over *every* division of 2 to [`EXACT_SPLIT_UP_TO`]
 /// primitives into two non-empty sides (1, 3 and 7 of them for 2, 3 and 4 primitives; the
 /// last primitive stays right, so each division is tried once), the first on ties. At least as
 /// good as any set of planes, and for so few primitives cheaper than binning them.
-fn exact_small_split(boxes: &[SimdBox]) -> Option<SmallSplit> {
+fn exact_small_split(boxes: &[SimdBox], sah: SahCost) -> Option<SmallSplit> {
     let n = boxes.len();
     debug_assert!((2..=EXACT_SPLIT_UP_TO).contains(&n));
     let mut best: Option<SmallSplit> = None;
@@ -691,8 +692,9 @@ fn exact_small_split(boxes: &[SimdBox]) -> Option<SmallSplit> {
                 right = right.union(*b);
             }
         }
-        let nl = mask.count_ones() as f32;
-        let w = left.half_area() * nl + right.half_area() * (n as f32 - nl);
+        let nl = mask.count_ones();
+        let (pl, pr) = (sah.packs(nl) as f32, sah.packs(n as u32 - nl) as f32);
+        let w = left.half_area() * pl + right.half_area() * pr;
         if best.as_ref().is_none_or(|b| w < b.weighted_area) {
             best = Some(SmallSplit {
                 left_mask: mask,
@@ -854,22 +856,33 @@ impl AxisBoxes {
 
 /// Sweeps the first `used` bins of every axis; the plane with the least weighted area wins
 /// (earlier axis and plane on ties). Only planes with primitives on both sides are considered.
-fn best_split(bins: &Bins, used: usize) -> Option<Split> {
+fn best_split(bins: &Bins, used: usize, sah: SahCost) -> Option<Split> {
     // Scratch arrays sized to the bins in use: a small node does not clear 32 entries.
     if used <= SMALL_NODE_BINS {
-        best_split_in::<SMALL_NODE_BINS>(bins, used)
+        best_split_in::<SMALL_NODE_BINS>(bins, used, sah)
     } else {
-        best_split_in::<BINS>(bins, used)
+        best_split_in::<BINS>(bins, used, sah)
+    }
+}
+
+/// `⌈count / P⌉` lane by lane (`count` holds whole numbers).
+#[inline(always)]
+fn packs4(count: F4, sah: SahCost) -> F4 {
+    if sah.pack_width <= 1 {
+        count
+    } else {
+        F4::from_array(count.to_array().map(|c| sah.packs(c as u32) as f32))
     }
 }
 
 /// [`best_split`] with room for `N ≥ used` bins.
 #[inline(always)]
-fn best_split_in<const N: usize>(bins: &Bins, used: usize) -> Option<Split> {
+fn best_split_in<const N: usize>(bins: &Bins, used: usize, sah: SahCost) -> Option<Split> {
     // Right to left: the area and count of everything right of each plane.
     let zero = F4::splat(0.0);
     let mut right_area = [zero; N];
     let mut right_count = [zero; N];
+    let mut right_packs = [zero; N];
     let (mut acc, mut count) = (AxisBoxes::empty(), zero);
     for b in (1..used).rev() {
         let (boxes, n) = AxisBoxes::of(bins, b);
@@ -877,6 +890,7 @@ fn best_split_in<const N: usize>(bins: &Bins, used: usize) -> Option<Split> {
         count = count + n;
         right_area[b] = acc.half_areas();
         right_count[b] = count;
+        right_packs[b] = packs4(count, sah);
     }
     // Left to right: score each plane on all three axes at once, keeping per axis the first
     // plane of least weighted area.
@@ -889,7 +903,7 @@ fn best_split_in<const N: usize>(bins: &Bins, used: usize) -> Option<Split> {
         acc = acc.union(&boxes);
         count = count + n;
         let both_sides = count.simd_gt(zero) & right_count[b].simd_gt(zero);
-        let w = acc.half_areas() * count + right_area[b] * right_count[b];
+        let w = acc.half_areas() * packs4(count, sah) + right_area[b] * right_packs[b];
         let better = both_sides & (w.simd_lt(best_w) | !found);
         best_w = F4::select(better, w, best_w);
         best_bin = F4::select(better, F4::splat(b as f32), best_bin);
@@ -958,7 +972,8 @@ mod tests {
             for n in 2..=EXACT_SPLIT_UP_TO {
                 let aabbs = random_boxes(n, seed * 7 + n as u64);
                 let boxes: Vec<SimdBox> = aabbs.iter().map(SimdBox::from_aabb).collect();
-                let s = exact_small_split(&boxes).expect("two or more boxes always split");
+                let s = exact_small_split(&boxes, crate::bvh::SahCost::default())
+                    .expect("two or more boxes always split");
                 // The mask names a proper, non-empty left side, and its boxes are the sides'.
                 let left: Vec<SimdBox> = (0..n)
                     .filter(|&i| s.left_mask & (1 << i) != 0)

@@ -23,8 +23,8 @@
 //!    arriving child leaves its box, SAH cost and shape in the node's child slot and stops; the
 //!    second finds both children done, computes the node's box and cost, decides whether the
 //!    subtree collapses into one leaf (at most `max_leaf_size` primitives and
-//!    `C_isect·N·A ≤ C_trav·A + cost(L) + cost(R)`), writes the finished children pair in its
-//!    output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
+//!    `C_isect·⌈N/P⌉·A ≤ C_trav·A + cost(L) + cost(R)`, `P` the [`SahCost`]'s pack width),
+//!    writes the finished children pair in its output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
 //!    flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
 //!    from both sides, whose arrival order is known, was measured and made no difference:
 //!    uncontended swaps are cheap here). A node whose children are two leaves (40% of the
@@ -76,14 +76,42 @@
 //!   plain (non-atomic) slot stores through raw pointers: no measurable gain, so none;
 //! - buffers allocated on huge pages (`MADV_HUGEPAGE`): cold builds (fresh buffers) 110 → 67 ms
 //!   on one thread, 81 → 42 ms on two; warm ones unchanged or slightly faster.
+//!
+//! ## The leaf cost ([`LBVH_SAH`])
+//!
+//! The wide layouts test a leaf's triangles 4 at a time, and their collapse
+//! (`bvh/collapse.rs`) already costs leaves per pack. Costing the LBVH's own leaves the
+//! same way (`P = 4`) makes fuller binary leaves, so the tree, the collapse's DP and its
+//! emission all have fewer nodes; but the collapse can only keep a binary leaf whole, so it
+//! also loses choices. `C_isect = 3` per pack keeps most of the gain in build time and almost
+//! none of the loss in trace speed. Measured with `envoy-bench --peers envoy-lbvh` (BVH8, one
+//! thread, 10^6 rays per set, 2-core Zen 5 EPYC, textbook costs and the packed ones alternated,
+//! two runs each):
+//! - `C_isect = 3`, `P = 4`: fresh build of the 1M sphere 71.2 / 70.8 → 61.4 / 62.3 ms (two
+//!   threads 49.0 / 43.7 → 40.6 / 38.9), dragon 89.2 / 89.8 → 72.2 / 71.5 ms, sponza 5.5 /
+//!   5.7 → 5.1 / 5.3 ms; memory of the sphere's tree 83.1 → 75.7 MiB; trace rates within 1.3%
+//!   on every ray set of the three meshes (sphere: primary −0.5%, incoherent −1%, bounce −1.3%);
+//! - `C_isect = 2`: sphere build −21%, but incoherent and centre rays −3 to −5%;
+//! - `C_isect = 1`: sphere build −25%, incoherent rays −12%, centre rays −14%.
+//!
+//! The binned builder with the same constants built the sphere and the dragon 21–23% faster,
+//! but traced sponza's incoherent and centre rays 4–7% slower, so it keeps the textbook costs.
 
 mod top_down;
+
+/// The SAH constants [`BuildOptions::with_builder`] gives the LBVH: leaves costed per pack of
+/// 4 primitives, a pack test at 3 node visits (see the module documentation).
+pub const LBVH_SAH: SahCost = SahCost {
+    traversal: 1.0,
+    intersection: 3.0,
+    pack_width: 4,
+};
 
 use super::BuildOptions;
 use super::morton::{MortonBits, spread_bits_10_lookup, spread_bits_21};
 use super::radix_sort::{RadixKey, radix_sort_keys};
 use crate::bvh::collapse::{CollapseOptions, Dp, NoDp, SolvedTable, Splits};
-use crate::bvh::{Bvh2, Bvh2Node};
+use crate::bvh::{Bvh2, Bvh2Node, SahCost};
 use envoy_math::{Aabb, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
@@ -441,33 +469,23 @@ fn build_with<K: LbvhKey>(
     }
 
     if options.lbvh_tree == LbvhTree::TopDown {
-        let (max_leaf, c_trav, c_isect) = (
-            options.max_leaf_size,
-            options.sah.traversal,
-            options.sah.intersection,
-        );
+        let (max_leaf, sah) = (options.max_leaf_size, options.sah);
         let (td, table) = (&mut scratch.top_down, &mut scratch.collapse_table);
         let t = &mut timings;
         // The pass solves the wide collapse's DP too when asked, for the widths there are.
         scratch.collapse_solved = match scratch.collapse {
             Some((8, o)) => {
                 let dp = Dp::<8>::new(&o);
-                top_down::build(
-                    keys, boxes, max_leaf, c_trav, c_isect, &dp, td, out, table, t,
-                );
+                top_down::build(keys, boxes, max_leaf, sah, &dp, td, out, table, t);
                 scratch.collapse
             }
             Some((4, o)) => {
                 let dp = Dp::<4>::new(&o);
-                top_down::build(
-                    keys, boxes, max_leaf, c_trav, c_isect, &dp, td, out, table, t,
-                );
+                top_down::build(keys, boxes, max_leaf, sah, &dp, td, out, table, t);
                 scratch.collapse
             }
             _ => {
-                top_down::build(
-                    keys, boxes, max_leaf, c_trav, c_isect, &NoDp, td, out, table, t,
-                );
+                top_down::build(keys, boxes, max_leaf, sah, &NoDp, td, out, table, t);
                 None
             }
         };
@@ -502,8 +520,7 @@ fn build_with<K: LbvhKey>(
         live: &scratch.live[..n - 1],
         epoch: scratch.epoch,
         max_leaf: options.max_leaf_size,
-        c_trav: options.sah.traversal,
-        c_isect: options.sah.intersection,
+        sah: options.sah,
     };
     out.prim_indices
         .par_chunks_mut(CHUNK)
@@ -749,8 +766,7 @@ struct BottomUp<'a, K> {
     live: &'a [AtomicU8],
     epoch: u32,
     max_leaf: u32,
-    c_trav: f32,
-    c_isect: f32,
+    sah: SahCost,
 }
 
 impl<K: LbvhKey> BottomUp<'_, K> {
@@ -770,7 +786,7 @@ impl<K: LbvhKey> BottomUp<'_, K> {
             let b = self.boxes[id as usize];
             Sub {
                 bounds: b,
-                cost: self.c_isect * half_area(&b),
+                cost: self.sah.intersection * half_area(&b),
                 tag: 1,
             }
         };
@@ -862,8 +878,8 @@ impl<K: LbvhKey> BottomUp<'_, K> {
         let bounds = l.bounds.union_finite(r.bounds);
         let area = half_area(&bounds);
         let count = (hi - lo + 1) as u32;
-        let split_cost = self.c_trav * area + l.cost + r.cost;
-        let leaf_cost = self.c_isect * area * count as f32;
+        let split_cost = self.sah.traversal * area + l.cost + r.cost;
+        let leaf_cost = self.sah.intersection * area * self.sah.packs(count) as f32;
         if count <= self.max_leaf && leaf_cost <= split_cost {
             // The whole subtree becomes one leaf: none of the pairs below it (splits lo..hi)
             // is emitted, whatever its own node decided. They were all decided before this
@@ -1259,7 +1275,8 @@ mod tests {
     #[test]
     fn top_down_and_karras_give_the_same_tree() {
         // Bit for bit, on one thread (one part, built in place) and on two and three (parts
-        // built apart and copied into place), with and without collapse, for both key lengths.
+        // built apart and copied into place), with and without collapse (costed per primitive
+        // and per pack of 4), for both key lengths.
         let same = vec![Aabb::from_point(Vec3::ONE); 9000];
         let mut clustered = random_boxes(30_000, 9);
         for b in clustered.iter_mut().step_by(3) {
@@ -1276,7 +1293,7 @@ mod tests {
         ];
         for boxes in &inputs {
             for bits in [MortonBits::Bits30, MortonBits::Bits63] {
-                for leaf in [1, 4, 8] {
+                for (leaf, pack_width) in [(1, 1), (4, 1), (8, 1), (4, 4), (8, 4)] {
                     for threads in [1, 2, 3] {
                         let pool = rayon::ThreadPoolBuilder::new()
                             .num_threads(threads)
@@ -1288,12 +1305,19 @@ mod tests {
                                 max_leaf_size: leaf,
                                 morton_bits: bits,
                                 lbvh_tree: tree,
+                                sah: SahCost {
+                                    pack_width,
+                                    ..SahCost::default()
+                                },
                                 ..BuildOptions::default()
                             };
                             pool.install(|| build_bvh2(boxes, &opts))
                         };
                         let (a, b) = (build(LbvhTree::TopDown), build(LbvhTree::Karras));
-                        let what = format!("n {} leaf {leaf} threads {threads}", boxes.len());
+                        let what = format!(
+                            "n {} leaf {leaf} pack {pack_width} threads {threads}",
+                            boxes.len()
+                        );
                         assert_eq!(a.nodes, b.nodes, "{what}");
                         assert_eq!(a.prim_indices, b.prim_indices, "{what}");
                         a.validate(Some(boxes)).unwrap();

@@ -7,10 +7,11 @@
 //! `max_leaf_size` primitives and
 //!
 //! ```text
-//!   C_isect · N · A  ≤  C_trav · A + cost(L) + cost(R),
+//!   C_isect · ⌈N / P⌉ · A  ≤  C_trav · A + cost(L) + cost(R),
 //! ```
 //!
-//! with `cost` the best (collapsed or not) cost of each child, so the result's SAH cost is never
+//! with `cost` the best (collapsed or not) cost of each child and `P` the
+//! [`SahCost`](crate::bvh::SahCost)'s pack width, so the result's SAH cost is never
 //! above the input's (keeping every node is one of the options weighed).
 //!
 //! Two passes, both recursive and split into rayon tasks near the root: one bottom-up for every
@@ -21,7 +22,7 @@
 //! depth, which every caller bounds by [`super::MAX_TREE_DEPTH`].
 
 use super::BuildOptions;
-use crate::bvh::{Bvh2, Bvh2Node};
+use crate::bvh::{Bvh2, Bvh2Node, SahCost};
 use envoy_math::Aabb;
 use std::sync::atomic::{AtomicU32, Ordering};
 
@@ -65,8 +66,7 @@ pub(crate) fn collapse_into(
         src,
         info: scratch,
         max_leaf: options.max_leaf_size,
-        c_trav: options.sah.traversal,
-        c_isect: options.sah.intersection,
+        sah: options.sah,
     };
     ctx.costs(0, 0);
     let total = scratch.size[0].load(Ordering::Relaxed) as usize;
@@ -83,8 +83,7 @@ struct Ctx<'a> {
     src: &'a Bvh2,
     info: &'a CollapseScratch,
     max_leaf: u32,
-    c_trav: f32,
-    c_isect: f32,
+    sah: SahCost,
 }
 
 impl Ctx<'_> {
@@ -97,7 +96,7 @@ impl Ctx<'_> {
         if nd.is_leaf() {
             self.info.count[i].store(nd.count, Ordering::Relaxed);
             self.info.size[i].store(1, Ordering::Relaxed);
-            return self.c_isect * area * nd.count as f32;
+            return self.sah.intersection * area * self.sah.packs(nd.count) as f32;
         }
         let (l, r) = (nd.first, nd.first + 1);
         let (cl, cr) = if depth < PARALLEL_DEPTH {
@@ -107,8 +106,8 @@ impl Ctx<'_> {
         };
         let load = |v: &[AtomicU32], k: u32| v[k as usize].load(Ordering::Relaxed);
         let count = load(&self.info.count, l) + load(&self.info.count, r);
-        let split_cost = self.c_trav * area + cl + cr;
-        let leaf_cost = self.c_isect * area * count as f32;
+        let split_cost = self.sah.traversal * area + cl + cr;
+        let leaf_cost = self.sah.intersection * area * self.sah.packs(count) as f32;
         self.info.count[i].store(count, Ordering::Relaxed);
         if count <= self.max_leaf && leaf_cost <= split_cost {
             self.info.size[i].store(1, Ordering::Relaxed);

@@ -189,10 +189,17 @@ impl BuildOptions {
         }
     }
 
-    /// Default options with the given builder.
+    /// Default options with the given builder, and the SAH constants tuned for it: the
+    /// textbook ones ([`SahCost::default`]) except for the LBVH, which costs its leaves per
+    /// pack of 4 ([`lbvh::LBVH_SAH`]).
     pub fn with_builder(builder: Builder) -> Self {
+        let sah = match builder {
+            Builder::Lbvh => lbvh::LBVH_SAH,
+            _ => SahCost::default(),
+        };
         Self {
             builder,
+            sah,
             ..Self::default()
         }
     }
@@ -554,5 +561,68 @@ mod tests {
             err.to_string()
                 .contains("available: sah, binned, lbvh, ploc, trbvh, sbvh")
         );
+    }
+
+    #[test]
+    fn every_builder_honours_the_pack_width() {
+        // Costing leaves per pack of 4 makes leaves of up to 4 primitives as cheap as leaves of
+        // one: fewer, fuller leaves. The LBVH's collapse is the optimal one for its radix tree,
+        // so under the pack cost its tree is never dearer than the tree costed per primitive.
+        let boxes = test_support::random_boxes(20_000, 17);
+        let packed = SahCost {
+            pack_width: 4,
+            ..SahCost::default()
+        };
+        for &builder in Builder::ALL {
+            let build = |sah| {
+                build_bvh2(
+                    &boxes,
+                    &BuildOptions {
+                        sah,
+                        ..BuildOptions::with_builder(builder)
+                    },
+                )
+            };
+            let (plain, wide) = (build(SahCost::default()), build(packed));
+            // Spatial splits clip primitives' boxes to the nodes they end up in.
+            let valid = if builder.splits_primitives() {
+                wide.validate_clipped(Some(&boxes))
+            } else {
+                wide.validate(Some(&boxes))
+            };
+            valid.unwrap_or_else(|e| panic!("{builder:?}: {e}"));
+            let (a, b) = (plain.stats(), wide.stats());
+            assert!(
+                b.leaves < a.leaves && b.mean_leaf_size() > a.mean_leaf_size(),
+                "{builder:?}: {} leaves (mean {:.2}) with packs, {} (mean {:.2}) without",
+                b.leaves,
+                b.mean_leaf_size(),
+                a.leaves,
+                a.mean_leaf_size()
+            );
+            if builder == Builder::Lbvh {
+                let (cp, cw) = (plain.sah_cost(packed), wide.sah_cost(packed));
+                assert!(cw <= cp * (1.0 + 1e-6), "lbvh: {cw} > {cp}");
+            }
+        }
+    }
+
+    #[test]
+    fn pack_costs_round_up_to_whole_packs() {
+        let c = SahCost {
+            intersection: 2.0,
+            pack_width: 4,
+            ..SahCost::default()
+        };
+        let packs: Vec<u32> = (0..10).map(|n| c.packs(n)).collect();
+        assert_eq!(packs, [0, 1, 1, 1, 1, 2, 2, 2, 2, 3]);
+        assert_eq!(c.leaf_cost(5), 4.0);
+        for pack_width in [0, 1] {
+            let c = SahCost {
+                pack_width,
+                ..SahCost::default()
+            };
+            assert_eq!(c.packs(7), 7);
+        }
     }
 }

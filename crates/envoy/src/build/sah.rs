@@ -4,8 +4,8 @@
 //! every one of the `n − 1` cut positions is scored with the surface area heuristic
 //!
 //! ```text
-//!   cost(split) = C_trav + C_isect · (SA(L)·|L| + SA(R)·|R|) / SA(node),
-//!   cost(leaf)  = C_isect · n,
+//!   cost(split) = C_trav + C_isect · (SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉) / SA(node),
+//!   cost(leaf)  = C_isect · ⌈n/P⌉,
 //! ```
 //!
 //! (MacDonald & Booth 1990; the sweep as in Wald, Boulos & Shirley, "Ray Tracing Deformable
@@ -69,7 +69,7 @@ struct Sweep<'a> {
 struct Cut {
     axis: usize,
     left: usize,
-    /// `SA(L)·|L| + SA(R)·|R|` in half-areas.
+    /// `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` in half-areas.
     weighted_area: f32,
 }
 
@@ -100,7 +100,7 @@ impl Sweep<'_> {
             // Every box is a point or a line: SAH says nothing, so only size decides.
             f32::INFINITY
         };
-        let leaf_cost = sah.intersection * count as f32;
+        let leaf_cost = sah.leaf_cost(count as u32);
         if count <= self.options.max_leaf_size as usize && leaf_cost <= split_cost {
             self.nodes[index] = leaf;
             return;
@@ -121,6 +121,8 @@ impl Sweep<'_> {
     /// into balanced halves rather than a chain, and the result is deterministic.
     fn best_cut(&mut self, begin: usize, end: usize) -> Cut {
         let count = end - begin;
+        let sah = self.options.sah;
+        let packs = |n: usize| sah.packs(n as u32) as f32;
         let mut best = Cut {
             axis: 0,
             left: count / 2,
@@ -136,7 +138,7 @@ impl Sweep<'_> {
             let mut acc = Aabb::EMPTY;
             for i in 1..count {
                 acc = acc.union_finite(self.boxes[ids[i - 1] as usize]);
-                let w = acc.half_area() * i as f32 + self.right_area[i] * (count - i) as f32;
+                let w = acc.half_area() * packs(i) + self.right_area[i] * packs(count - i);
                 let off_centre = i.abs_diff(count / 2);
                 if w < best.weighted_area
                     || (w == best.weighted_area && off_centre < best.left.abs_diff(count / 2))

@@ -112,7 +112,7 @@ use super::BuildOptions;
 use super::binned;
 use super::simd_box::{F4, SimdBox};
 use crate::TriangleMesh;
-use crate::bvh::{Bvh2, Bvh2Node};
+use crate::bvh::{Bvh2, Bvh2Node, SahCost};
 use envoy_math::{Aabb, Float, Lane, Vec3};
 use rayon::prelude::*;
 
@@ -413,10 +413,10 @@ impl<const B: usize> Slabs<B> {
         self
     }
 
-    /// The plane (axis, k: slabs `< k` left) with the least `SA(L)·N_L + SA(R)·N_R` among the
-    /// first `used` slabs of each axis, where `N_L + N_R − n ≤ extra` (duplicates allowed).
-    /// Ties go to the earlier axis and plane.
-    fn best(&self, used: usize, n: u32, extra: u32) -> Option<Plane> {
+    /// The plane (axis, k: slabs `< k` left) with the least `SA(L)·⌈N_L/P⌉ + SA(R)·⌈N_R/P⌉`
+    /// among the first `used` slabs of each axis, where `N_L + N_R − n ≤ extra` (duplicates
+    /// allowed). Ties go to the earlier axis and plane.
+    fn best(&self, used: usize, n: u32, extra: u32, sah: SahCost) -> Option<Plane> {
         let mut best: Option<Plane> = None;
         for axis in 0..3 {
             let mut right = [(SimdBox::empty(), 0u32); B];
@@ -438,7 +438,8 @@ impl<const B: usize> Slabs<B> {
                 if nl == 0 || nr == 0 || nl + nr > n + extra {
                     continue;
                 }
-                let cost = left.0.half_area() * nl as f32 + rbox.half_area() * nr as f32;
+                let (pl, pr) = (sah.packs(nl) as f32, sah.packs(nr) as f32);
+                let cost = left.0.half_area() * pl + rbox.half_area() * pr;
                 if best.as_ref().is_none_or(|b| cost < b.cost) {
                     best = Some(Plane {
                         axis,
@@ -647,7 +648,9 @@ impl<S: Splitter> Builder<'_, S> {
             return Decision::Leaf;
         }
         let grid = Grid::new(centres, n.clamp(2, OBJECT_BINS));
-        let object = self.object_bins(refs, &grid).best(grid.count, n as u32, 0);
+        let object = self
+            .object_bins(refs, &grid)
+            .best(grid.count, n as u32, 0, self.options.sah);
         let area = bounds.half_area();
         let mut best = object.map(Decision::Object);
         let mut best_cost = object.map_or(f32::INFINITY, |p| p.cost);
@@ -664,10 +667,12 @@ impl<S: Splitter> Builder<'_, S> {
             // documentation (the other axis practically never had the best spatial split).
             let longest = bounds.largest_axis().index();
             let axes = (1 << longest) | object.map_or(0, |p| 1 << p.axis);
-            if let Some(p) =
-                self.spatial_bins(refs, &planes, axes)
-                    .best(SPATIAL_BINS, n as u32, extra)
-                && p.cost < best_cost
+            if let Some(p) = self.spatial_bins(refs, &planes, axes).best(
+                SPATIAL_BINS,
+                n as u32,
+                extra,
+                self.options.sah,
+            ) && p.cost < best_cost
             {
                 best_cost = p.cost;
                 best = Some(Decision::Spatial(p, planes[p.axis][p.k]));
@@ -678,7 +683,7 @@ impl<S: Splitter> Builder<'_, S> {
         match best {
             Some(d) if area > 0.0 => {
                 let split_cost = sah.traversal + sah.intersection * best_cost / area;
-                if n <= max_leaf && sah.intersection * n as f32 <= split_cost {
+                if n <= max_leaf && sah.leaf_cost(n as u32) <= split_cost {
                     Decision::Leaf
                 } else {
                     d
@@ -814,7 +819,10 @@ impl<S: Splitter> Builder<'_, S> {
     fn spatial_partition(&self, refs: Vec<Ref>, p: &Plane, pos: f32) -> (Vec<Ref>, Vec<Ref>) {
         let axis = p.axis;
         let (al, ar) = (p.left.half_area(), p.right.half_area());
-        let [nl, nr] = p.counts.map(|c| c as f32);
+        // Costs in packs, as the plane was chosen; one reference fewer on a side may drop a pack.
+        let sah = self.options.sah;
+        let [nl, nr] = p.counts.map(|c| sah.packs(c) as f32);
+        let [nl1, nr1] = p.counts.map(|c| sah.packs(c.saturating_sub(1)) as f32);
         let split_cost = al * nl + ar * nr;
         // Per reference: (left part, right part), either possibly empty.
         let place = |r: &Ref| -> (Aabb, Aabb) {
@@ -825,8 +833,8 @@ impl<S: Splitter> Builder<'_, S> {
                 return (Aabb::EMPTY, r.bounds);
             }
             let b = SimdBox::from_aabb(&r.bounds);
-            let only_left = p.left.union(b).half_area() * nl + ar * (nr - 1.0);
-            let only_right = al * (nl - 1.0) + p.right.union(b).half_area() * nr;
+            let only_left = p.left.union(b).half_area() * nl + ar * nr1;
+            let only_right = al * nl1 + p.right.union(b).half_area() * nr;
             if only_left < split_cost && only_left <= only_right {
                 return (r.bounds, Aabb::EMPTY);
             }

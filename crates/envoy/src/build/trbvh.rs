@@ -30,7 +30,7 @@
 
 use super::BuildOptions;
 use super::lbvh::half_area;
-use crate::bvh::{Bvh2, Bvh2Node};
+use crate::bvh::{Bvh2, Bvh2Node, SahCost};
 use envoy_math::Aabb;
 
 /// Leaves per treelet (the paper's 7: 3^7 work per treelet, most of the quality).
@@ -119,8 +119,7 @@ pub(crate) fn optimize_into(
     } = scratch;
     super::leaf_collapse::collapse_into(tree, &fine, collapse, cur);
     let pass = Pass {
-        c_trav: options.sah.traversal,
-        c_isect: options.sah.intersection,
+        sah: options.sah,
         max_leaf: options.max_leaf_size,
     };
     // Every entry a pass reads is written by it first.
@@ -158,8 +157,7 @@ impl TrbvhScratch {
 }
 
 struct Pass {
-    c_trav: f32,
-    c_isect: f32,
+    sah: SahCost,
     max_leaf: u32,
 }
 
@@ -177,7 +175,7 @@ impl Pass {
         let area = half_area(&me.bounds);
         if me.is_leaf() {
             return Aux {
-                cost: self.c_isect * area * me.count as f32,
+                cost: self.sah.intersection * area * self.sah.packs(me.count) as f32,
                 count: me.count,
                 height: 1,
             };
@@ -211,7 +209,7 @@ impl Pass {
         aux[0] = al;
         aux[1] = ar;
         let count = al.count + ar.count;
-        let split_cost = self.c_trav * area + al.cost + ar.cost;
+        let split_cost = self.sah.traversal * area + al.cost + ar.cost;
         let mut mine = Aux {
             cost: self.best_of(area, count, split_cost),
             count,
@@ -226,7 +224,7 @@ impl Pass {
     /// The cost of a node: as a leaf when allowed and cheaper, else `split_cost`.
     #[inline(always)]
     fn best_of(&self, area: f32, count: u32, split_cost: f32) -> f32 {
-        let leaf = self.c_isect * area * count as f32;
+        let leaf = self.sah.intersection * area * self.sah.packs(count) as f32;
         if count <= self.max_leaf && leaf <= split_cost {
             leaf
         } else {
@@ -330,12 +328,12 @@ impl Pass {
                 }
             }
             let area = half_area(&boxes[s]);
-            cost[s] = self.best_of(area, count[s], self.c_trav * area + best);
+            cost[s] = self.best_of(area, count[s], self.sah.traversal * area + best);
             part[s] = best_p as u8;
         }
         let new_split = {
             let p = part[full] as usize;
-            self.c_trav * half_area(&me.bounds) + cost[p] + cost[full ^ p]
+            self.sah.traversal * half_area(&me.bounds) + cost[p] + cost[full ^ p]
         };
         // Keep the tree unless the new one is clearly cheaper (rounding alone can favour either).
         if new_split >= split_cost * (1.0 - 1e-6) {

@@ -7,17 +7,25 @@ use super::{Bvh2, Bvh2Node};
 /// The SAH cost of a tree is
 ///
 /// ```text
-///   cost = ( C_trav · Σ_internal SA(n)  +  C_isect · Σ_leaf SA(l) · N(l) ) / SA(root)
+///   cost = ( C_trav · Σ_internal SA(n)  +  C_isect · Σ_leaf SA(l) · ⌈N(l) / P⌉ ) / SA(root)
 /// ```
 ///
 /// the expected cost of a random ray that hits the root box (MacDonald & Booth 1990; Goldsmith &
-/// Salmon 1987). Envoy's default, used by every report, is `C_trav = 1`, `C_isect = 1`.
+/// Salmon 1987), where a leaf's primitives are tested `P` at a time (`pack_width`; Embree's
+/// builders call it the block size). Envoy's default, used by every report, is `C_trav = 1`,
+/// `C_isect = 1`, `P = 1`: the textbook formula.
+///
+/// Every builder weighs its leaves and splits with these constants, so a `pack_width` above 1
+/// makes leaves of up to `P` primitives as cheap as leaves of one: fewer, fuller leaves and
+/// fewer nodes, which is what the wide layouts' packs of 4 triangles test in one step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SahCost {
     /// Cost of visiting one internal node (testing its children's boxes).
     pub traversal: f32,
-    /// Cost of testing one primitive.
+    /// Cost of testing one primitive, or one pack of `pack_width` primitives.
     pub intersection: f32,
+    /// Primitives a leaf tests in one step (`P`, at least 1; 0 counts as 1).
+    pub pack_width: u32,
 }
 
 impl Default for SahCost {
@@ -25,7 +33,25 @@ impl Default for SahCost {
         Self {
             traversal: 1.0,
             intersection: 1.0,
+            pack_width: 1,
         }
+    }
+}
+
+impl SahCost {
+    /// Packs that `n` primitives fill: `⌈n / P⌉`.
+    #[inline(always)]
+    pub fn packs(&self, n: u32) -> u32 {
+        match self.pack_width {
+            0 | 1 => n,
+            p => n.div_ceil(p),
+        }
+    }
+
+    /// A leaf's cost per unit of its area: `C_isect · ⌈n / P⌉`.
+    #[inline(always)]
+    pub fn leaf_cost(&self, n: u32) -> f32 {
+        self.intersection * self.packs(n) as f32
     }
 }
 
@@ -62,11 +88,11 @@ impl BvhStats {
 }
 
 /// One node's term of [`Bvh2::sah_cost`] before normalisation: `C_trav · SA` for an internal
-/// node, `C_isect · SA · N` for a leaf (half-areas).
+/// node, `C_isect · SA · ⌈N / P⌉` for a leaf (half-areas).
 pub(crate) fn node_cost(n: &Bvh2Node, c: SahCost) -> f64 {
     let a = n.bounds.half_area() as f64;
     if n.is_leaf() {
-        c.intersection as f64 * a * n.count as f64
+        c.intersection as f64 * a * c.packs(n.count) as f64
     } else {
         c.traversal as f64 * a
     }
@@ -83,8 +109,12 @@ impl Bvh2 {
         if root_area > 0.0 {
             sum / root_area
         } else {
-            // A flat root box (all primitives in one plane point): count leaves' primitives.
-            (self.prim_indices.len() as f64) * c.intersection as f64
+            // A flat root box (all primitives in one plane point): count leaves' packs.
+            self.nodes
+                .iter()
+                .filter(|n| n.is_leaf())
+                .map(|n| c.intersection as f64 * c.packs(n.count) as f64)
+                .sum()
         }
     }
 

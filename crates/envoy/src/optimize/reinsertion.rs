@@ -399,8 +399,14 @@ mod tests {
     fn reinsertion_never_raises_the_cost_and_keeps_trees_valid() {
         for n in [0, 1, 2, 3, 5, 40, 3000, 30_000] {
             let boxes = random_boxes(n, 7 + n as u64);
-            for &builder in Builder::ALL {
-                let opts = BuildOptions::with_builder(builder);
+            // Every builder with its tuned constants, and the LBVH with the textbook ones too.
+            let textbook_lbvh = BuildOptions {
+                sah: SahCost::default(),
+                ..BuildOptions::with_builder(Builder::Lbvh)
+            };
+            let all = Builder::ALL.iter().map(|&b| BuildOptions::with_builder(b));
+            for opts in all.chain([textbook_lbvh]) {
+                let builder = opts.builder;
                 let mut tree = build_bvh2(&boxes, &opts);
                 let before = tree.sah_cost(opts.sah);
                 let report = optimize(&mut tree, &opts, &Reinsertion::default());
@@ -423,7 +429,13 @@ mod tests {
                 assert!(tree.depth() <= MAX_TREE_DEPTH as usize);
                 if n >= 3000 && builder == Builder::Lbvh {
                     assert!(report.applied > 0, "{report:?}");
-                    assert!(after < before * 0.99, "lbvh {before} → {after}");
+                    // Costed per pack, leaves of up to 4 cost alike and moves gain less.
+                    let gain = if opts.sah == SahCost::default() {
+                        0.99
+                    } else {
+                        0.995
+                    };
+                    assert!(after < before * gain, "lbvh {before} → {after}");
                 }
             }
         }

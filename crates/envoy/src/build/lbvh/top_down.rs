@@ -32,7 +32,7 @@
 
 use super::{INTERNAL, LbvhKey, LbvhTimings, PREFETCH, Sub, half_area, ms, prefetch};
 use crate::bvh::collapse::{CollapseDp, Splits};
-use crate::bvh::{Bvh2, Bvh2Node};
+use crate::bvh::{Bvh2, Bvh2Node, SahCost};
 use envoy_math::Aabb;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -61,8 +61,7 @@ fn nested_bytes<T>(v: &Vec<Vec<T>>) -> usize {
 /// Costs and limits of the collapse decision.
 struct Collapse {
     max_leaf: u32,
-    c_trav: f32,
-    c_isect: f32,
+    sah: SahCost,
 }
 
 /// The serial recursion over one contiguous range of sorted keys.
@@ -258,8 +257,8 @@ impl<K: LbvhKey, D: CollapseDp> Subtree<'_, K, D> {
                 let bounds = top.left.sub.bounds.union_finite(cur.sub.bounds);
                 let area = half_area(&bounds);
                 let count = (k - top.lo + 1) as u32;
-                let split_cost = c.c_trav * area + top.left.sub.cost + cur.sub.cost;
-                let leaf_cost = c.c_isect * area * count as f32;
+                let split_cost = c.sah.traversal * area + top.left.sub.cost + cur.sub.cost;
+                let leaf_cost = c.sah.intersection * area * c.sah.packs(count) as f32;
                 if count <= c.max_leaf && leaf_cost <= split_cost {
                     // The whole subtree becomes one leaf: drop every pair written below it.
                     out.truncate(top.start);
@@ -323,7 +322,7 @@ impl<K: LbvhKey, D: CollapseDp> Subtree<'_, K, D> {
         Done {
             sub: Sub {
                 bounds: b,
-                cost: self.collapse.c_isect * area,
+                cost: self.collapse.sah.intersection * area,
                 tag: 1,
             },
             dp: self.dp.leaf(area, 1),
@@ -421,8 +420,7 @@ pub(super) fn build<K: LbvhKey, D: CollapseDp>(
     keys: &[K],
     boxes: &[Aabb],
     max_leaf: u32,
-    c_trav: f32,
-    c_isect: f32,
+    sah: SahCost,
     dp: &D,
     scratch: &mut TopDownScratch,
     out: &mut Bvh2,
@@ -430,11 +428,7 @@ pub(super) fn build<K: LbvhKey, D: CollapseDp>(
     timings: &mut LbvhTimings,
 ) {
     let n = keys.len();
-    let collapse = Collapse {
-        max_leaf,
-        c_trav,
-        c_isect,
-    };
+    let collapse = Collapse { max_leaf, sah };
     let whole = Subtree {
         keys,
         boxes,
@@ -609,7 +603,7 @@ impl<D: CollapseDp> Top<'_, D> {
                 debug_assert!(node.hi - node.lo + 1 > self.collapse.max_leaf as usize);
                 let bounds = l.sub.bounds.union_finite(r.sub.bounds);
                 let area = half_area(&bounds);
-                let cost = self.collapse.c_trav * area + l.sub.cost + r.sub.cost;
+                let cost = self.collapse.sah.traversal * area + l.sub.cost + r.sub.cost;
                 out.set(slot, &l, l_lo);
                 out.set(slot + 1, &r, r_lo);
                 let (dp, split) = self.dp.internal(area, &l.dp, &r.dp);

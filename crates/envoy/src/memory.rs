@@ -101,6 +101,48 @@ where
     acc
 }
 
+/// As [`par_fill`], `G` entries at a time: `items(i, k, &mut state)` makes entries
+/// `i .. i + k` as the first `k` of the array it returns (`k = G` except for the last group,
+/// whose other entries are dropped). Chunks are rounded up to whole groups.
+pub(crate) fn par_fill_groups<T, A, const G: usize>(
+    v: &mut Vec<T>,
+    n: usize,
+    chunk: usize,
+    init: impl Fn() -> A + Sync + Send,
+    items: impl Fn(usize, usize, &mut A) -> [T; G] + Sync + Send,
+    reduce: impl Fn(A, A) -> A + Sync + Send,
+) -> A
+where
+    T: Send,
+    A: Send,
+{
+    use rayon::prelude::*;
+    let chunk = chunk.max(1).next_multiple_of(G);
+    v.clear();
+    if v.capacity() < n {
+        *v = huge_vec(n);
+    }
+    let acc = v.spare_capacity_mut()[..n]
+        .par_chunks_mut(chunk)
+        .enumerate()
+        .map(|(c, slots)| {
+            let mut acc = init();
+            for (g, group) in slots.chunks_mut(G).enumerate() {
+                let made = items(c * chunk + g * G, group.len(), &mut acc);
+                for (slot, item) in group.iter_mut().zip(made) {
+                    slot.write(item);
+                }
+            }
+            acc
+        })
+        .reduce(&init, &reduce);
+    // SAFETY: as in `par_fill`: the chunks cover the first `n` spare slots, each group of a
+    // chunk is written whole (`zip` stops at the group's length, at most `G`), so entries
+    // `0..n` are initialised.
+    unsafe { v.set_len(n) };
+    acc
+}
+
 #[cfg(target_os = "linux")]
 fn advise_huge_pages(ptr: *const u8, bytes: usize) {
     if bytes < HUGE_PAGE {

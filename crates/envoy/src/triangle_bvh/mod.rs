@@ -103,11 +103,7 @@ impl TriangleBvh {
     pub fn rebuild(&mut self, mesh: &TriangleMesh<'_>) {
         let mut boxes = std::mem::take(&mut self.scratch.boxes);
         // The boxes, and in the same pass the check (and centre bounds) the LBVH needs.
-        let all_valid = collect_boxes(
-            mesh.triangle_count(),
-            |i| mesh.hittable_bounds(i),
-            &mut boxes,
-        );
+        let all_valid = collect_boxes(mesh, &mut boxes);
         if self.options.partition != Partition::None {
             // The tree is built over clusters instead (below), from these boxes.
             self.scratch.boxes = boxes;

@@ -75,33 +75,10 @@ where
     T: Send,
     A: Send,
 {
-    use rayon::prelude::*;
-    let chunk = chunk.max(1);
-    v.clear();
-    if v.capacity() < n {
-        *v = huge_vec(n);
-    }
-    let acc = v.spare_capacity_mut()[..n]
-        .par_chunks_mut(chunk)
-        .enumerate()
-        .map(|(c, slots)| {
-            let mut acc = init();
-            let base = c * chunk;
-            for (j, slot) in slots.iter_mut().enumerate() {
-                slot.write(item(base + j, &mut acc));
-            }
-            acc
-        })
-        .reduce(&init, &reduce);
-    // SAFETY: `par_chunks_mut` splits the first `n` spare slots into disjoint chunks that
-    // together cover all of them, and each chunk's loop wrote every slot of its chunk, so
-    // entries `0..n` are initialised. (Had `item` panicked, the panic would have left this
-    // function before here, with `v` empty.)
-    unsafe { v.set_len(n) };
-    acc
+    par_fill_groups::<T, A, 1>(v, n, chunk, init, |i, _, acc| [item(i, acc)], reduce)
 }
 
-/// As [`par_fill`], `G` entries at a time: `items(i, k, &mut state)` makes entries
+/// [`par_fill`], `G` entries at a time: `items(i, k, &mut state)` makes entries
 /// `i .. i + k` as the first `k` of the array it returns (`k = G` except for the last group,
 /// whose other entries are dropped). Chunks are rounded up to whole groups.
 pub(crate) fn par_fill_groups<T, A, const G: usize>(
@@ -136,9 +113,11 @@ where
             acc
         })
         .reduce(&init, &reduce);
-    // SAFETY: as in `par_fill`: the chunks cover the first `n` spare slots, each group of a
-    // chunk is written whole (`zip` stops at the group's length, at most `G`), so entries
-    // `0..n` are initialised.
+    // SAFETY: `par_chunks_mut` splits the first `n` spare slots into disjoint chunks that
+    // together cover all of them, and each chunk's loop wrote every slot of every group of it
+    // (`zip` stops at the group's length, at most `G`), so entries `0..n` are initialised.
+    // (Had `items` panicked, the panic would have left this function before here, with `v`
+    // empty.)
     unsafe { v.set_len(n) };
     acc
 }

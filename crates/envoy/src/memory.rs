@@ -94,6 +94,7 @@ where
     A: Send,
 {
     use rayon::prelude::*;
+    const { assert!(G > 0, "groups of at least one entry") };
     let chunk = chunk.max(1).next_multiple_of(G);
     v.clear();
     if v.capacity() < n {

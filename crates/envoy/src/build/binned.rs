@@ -612,7 +612,7 @@ impl Context<'_> {
         self.serial_small(rp, children[1], right_offset, depth + 1, first + 1, nodes);
     }
 
-    /// Whether a split of `n` primitives with weighted area `SA(L)·|L| + SA(R)·|R|` is kept
+    /// Whether a split of `n` primitives with weighted area `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` is kept
     /// for a node of half-area `area`: always when the node is too large for a leaf, else when
     /// its SAH cost is below the leaf's (a node without area cannot be judged: a leaf).
     fn split_beats_leaf(&self, n: usize, area: f32, weighted_area: f32) -> bool {

@@ -24,8 +24,8 @@
 //!    second finds both children done, computes the node's box and cost, decides whether the
 //!    subtree collapses into one leaf (at most `max_leaf_size` primitives and
 //!    `C_isect·⌈N/P⌉·A ≤ C_trav·A + cost(L) + cost(R)`, `P` the [`SahCost`]'s pack width),
-//!    writes the finished children pair in its output form and goes on up. Who arrives second is decided by an atomic swap on a per-node
-//!    flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
+//!    writes the finished children pair in its output form and goes on up. Who arrives second
+//!    is decided by an atomic swap on a per-node flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
 //!    from both sides, whose arrival order is known, was measured and made no difference:
 //!    uncontended swaps are cheap here). A node whose children are two leaves (40% of the
 //!    internal nodes on the sphere) is joined straight away by the walk over its leaves,

@@ -133,7 +133,9 @@ pub struct BuildOptions {
     /// Deepest tree (in nodes, root = 1). At this depth a node becomes a leaf whatever its size.
     /// At most [`MAX_DEPTH`].
     pub max_depth: u32,
-    /// SAH constants used to decide splits and leaves.
+    /// SAH constants used to decide splits and leaves. [`BuildOptions::with_builder`] picks
+    /// them per builder (the LBVH's are [`lbvh::LBVH_SAH`]); [`BuildOptions::default`] and a
+    /// struct update from it have the textbook ones, [`SahCost::default`].
     pub sah: SahCost,
     /// Morton code length for the LBVH builder.
     pub morton_bits: MortonBits,
@@ -415,7 +417,8 @@ pub fn build_bvh2_into(
 /// Four triangles at a time, their corners transposed into SSE lanes (`simd_box::F4`): the
 /// checks (finite corners, non-zero normal) and the min/max are then one instruction per axis
 /// for all four. The same operations in the same order as `hittable_bounds`, so the same boxes
-/// bit for bit (tested). Measured (1M-triangle sphere, warm `TriangleBvh::rebuild`, 2-core
+/// bit for bit (tested); the bounds of `min + max` are gathered per lane first, so where a
+/// `−0` and a `+0` tie they may keep the other one than the one-at-a-time fold did. Measured (1M-triangle sphere, warm `TriangleBvh::rebuild`, 2-core
 /// Zen 5 EPYC): one triangle at a time 6.7–6.8 ms on one thread and 3.5 on two, four at a time
 /// 3.9–4.0 and 2.2; the whole BVH8 rebuild 58.2–58.5 → 54.7–55.2 ms and 33.8–33.9 → 31.9–32.3
 /// (finiteness then tested as `x − x == 0`; the `|x| < ∞` form here, measured later on a host
@@ -713,6 +716,7 @@ mod tests {
             [2.0, 2.0, 2.0],
             [3.0, 3.0, 3.0],
             [f32::MAX, -f32::MAX, f32::MAX],
+            [-0.0, -0.0, -0.0],
         ]);
         let bad = [
             [v, 1, 2],
@@ -721,6 +725,8 @@ mod tests {
             [v + 2, v + 2, v + 3],
         ];
         let huge = [v + 5, 0, 1];
+        // Corners at −0 and +0 (vertex 0 of the sphere is on an axis): boxes keep their signs.
+        let signed_zero = [v + 6, v + 2, 0];
         for n in [0, 1, 3, 4, 5, 17, 16_384, 16_389, idx.len()] {
             for with_bad in [false, true] {
                 let mut tris = idx[..n.min(idx.len())].to_vec();
@@ -731,6 +737,7 @@ mod tests {
                     }
                 }
                 tris.push(huge);
+                tris.push(signed_zero);
                 let mesh = TriangleMesh::from_slices(&p, &tris).unwrap();
                 let mut boxes = Vec::new();
                 let sums = collect_boxes(&mesh, &mut boxes);
@@ -738,7 +745,11 @@ mod tests {
                 let mut expected = Some(Aabb::EMPTY);
                 for (t, b) in boxes.iter().enumerate() {
                     let e = mesh.hittable_bounds(t);
-                    assert_eq!(*b, e, "n {n}, triangle {t}");
+                    // Bits, so that a −0 / +0 difference shows.
+                    let bits = |b: &Aabb| {
+                        [b.min.to_array(), b.max.to_array()].map(|v| v.map(f32::to_bits))
+                    };
+                    assert_eq!(bits(b), bits(&e), "n {n}, triangle {t}");
                     expected = expected
                         .filter(|_| e.is_valid() && e.is_finite())
                         .map(|s| s.grow_point_finite(e.min + e.max));

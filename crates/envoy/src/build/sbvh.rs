@@ -17,12 +17,13 @@
 //!    **spatial split**: 16 equal slabs per axis over the node's box; every reference is
 //!    clipped into each slab it spans ("chopped binning"), each slab keeps the box of the parts
 //!    in it and counts the references that enter and exit in it. A sweep over the 15 planes
-//!    scores `SA(L)·enter(L) + SA(R)·exit(R)`.
+//!    scores `SA(L)·⌈enter(L)/P⌉ + SA(R)·⌈exit(R)/P⌉` (`P` the [`SahCost`]'s pack width, 1 by
+//!    default).
 //! 3. The cheaper of the two (or a leaf, when that is cheaper still and small enough) wins.
 //!    Applying a spatial split, each reference crossing the plane is either clipped into two or,
 //!    where that is cheaper by the SAH, **unsplit**: moved whole to one side (the paper's
 //!    reference unsplitting, `C_1 = SA(L ∪ B)·N_L + SA(R)·(N_R − 1)` and its mirror against
-//!    `C_split = SA(L)·N_L + SA(R)·N_R`).
+//!    `C_split = SA(L)·N_L + SA(R)·N_R`, each count `N` taken as `⌈N/P⌉`).
 //!
 //! **Memory budget.** Without a limit, spatial splits can multiply the references. The root
 //! gets a budget of `(max_duplication − 1)·n` extra references ([`SbvhOptions`]); a spatial
@@ -462,7 +463,7 @@ struct Plane {
     axis: usize,
     /// Bins (object) or slabs (spatial) `< k` go left.
     k: usize,
-    /// `SA(L)·N_L + SA(R)·N_R` in half-areas.
+    /// `SA(L)·⌈N_L/P⌉ + SA(R)·⌈N_R/P⌉` in half-areas.
     cost: f32,
     left: SimdBox,
     right: SimdBox,

@@ -11,7 +11,7 @@
 //! is numerically smaller),
 //!
 //! ```text
-//!   C(S) = min( C_isect · A(S) · N(S)  [if N(S) ≤ max_leaf_size],
+//!   C(S) = min( C_isect · A(S) · ⌈N(S)/P⌉  [if N(S) ≤ max_leaf_size],
 //!               C_trav · A(S) + min over partitions S = P ∪ Q of C(P) + C(Q) ),
 //! ```
 //!

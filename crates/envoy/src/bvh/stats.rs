@@ -15,7 +15,8 @@ use super::{Bvh2, Bvh2Node};
 /// builders call it the block size). Envoy's default, used by every report, is `C_trav = 1`,
 /// `C_isect = 1`, `P = 1`: the textbook formula.
 ///
-/// Every builder weighs its leaves and splits with these constants, so a `pack_width` above 1
+/// Every builder weighs its leaves and splits with these constants (the clusters' small inner
+/// trees, [`crate::cluster`], have fixed costs of their own), so a `pack_width` above 1
 /// makes leaves of up to `P` primitives as cheap as leaves of one: fewer, fuller leaves and
 /// fewer nodes, which is what the wide layouts' packs of 4 triangles test in one step.
 #[derive(Clone, Copy, Debug, PartialEq)]

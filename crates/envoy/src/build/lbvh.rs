@@ -90,7 +90,8 @@
 //! - `C_isect = 3`, `P = 4`: fresh build of the 1M sphere 71.2 / 70.8 → 61.4 / 62.3 ms (two
 //!   threads 49.0 / 43.7 → 40.6 / 38.9), dragon 89.2 / 89.8 → 72.2 / 71.5 ms, sponza 5.5 /
 //!   5.7 → 5.1 / 5.3 ms; memory of the sphere's tree 83.1 → 75.7 MiB; trace rates within 1.3%
-//!   on every ray set of the three meshes (sphere: primary −0.5%, incoherent −1%, bounce −1.3%);
+//!   on every ray set of the three meshes (sphere: primary −0.5%, incoherent −1%, bounce −1.3%),
+//!   and within 3% on two threads (sphere centre rays −2.8%, sponza incoherent and shadow −3%);
 //! - `C_isect = 2`: sphere build −21%, but incoherent and centre rays −3 to −5%;
 //! - `C_isect = 1`: sphere build −25%, incoherent rays −12%, centre rays −14%.
 //!

@@ -612,9 +612,10 @@ impl Context<'_> {
         self.serial_small(rp, children[1], right_offset, depth + 1, first + 1, nodes);
     }
 
-    /// Whether a split of `n` primitives with weighted area `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` is kept
-    /// for a node of half-area `area`: always when the node is too large for a leaf, else when
-    /// its SAH cost is below the leaf's (a node without area cannot be judged: a leaf).
+    /// Whether a split of `n` primitives with weighted area `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉`
+    /// is kept for a node of half-area `area`: always when the node is too large for a leaf,
+    /// else when its SAH cost is below the leaf's (a node without area cannot be judged: a
+    /// leaf).
     fn split_beats_leaf(&self, n: usize, area: f32, weighted_area: f32) -> bool {
         let sah = self.options.sah;
         n > self.options.max_leaf_size as usize
@@ -675,10 +676,11 @@ struct SmallSplit {
     weighted_area: f32,
 }
 
-/// The least `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` over *every* division of 2 to [`EXACT_SPLIT_UP_TO`]
-/// primitives into two non-empty sides (1, 3 and 7 of them for 2, 3 and 4 primitives; the
-/// last primitive stays right, so each division is tried once), the first on ties. At least as
-/// good as any set of planes, and for so few primitives cheaper than binning them.
+/// The least `SA(L)·⌈|L|/P⌉ + SA(R)·⌈|R|/P⌉` over *every* division of 2 to
+/// [`EXACT_SPLIT_UP_TO`] primitives into two non-empty sides (1, 3 and 7 of them for 2, 3 and
+/// 4 primitives; the last primitive stays right, so each division is tried once), the first on
+/// ties. At least as good as any set of planes, and for so few primitives cheaper than binning
+/// them.
 fn exact_small_split(boxes: &[SimdBox], sah: SahCost) -> Option<SmallSplit> {
     let n = boxes.len();
     debug_assert!((2..=EXACT_SPLIT_UP_TO).contains(&n));

@@ -25,8 +25,9 @@
 //!    subtree collapses into one leaf (at most `max_leaf_size` primitives and
 //!    `C_isect·⌈N/P⌉·A ≤ C_trav·A + cost(L) + cost(R)`, `P` the [`SahCost`]'s pack width),
 //!    writes the finished children pair in its output form and goes on up. Who arrives second
-//!    is decided by an atomic swap on a per-node flag (no locks; skipping the swap for nodes that one thread's chunk of leaves reaches
-//!    from both sides, whose arrival order is known, was measured and made no difference:
+//!    is decided by an atomic swap on a per-node flag (no locks; skipping the swap for nodes
+//!    that one thread's chunk of leaves reaches from both sides, whose arrival order is known,
+//!    was measured and made no difference:
 //!    uncontended swaps are cheap here). A node whose children are two leaves (40% of the
 //!    internal nodes on the sphere) is joined straight away by the walk over its leaves,
 //!    without slots or flag (measured 20% off this phase). The node-to-parent step uses the
@@ -880,7 +881,7 @@ impl<K: LbvhKey> BottomUp<'_, K> {
         let area = half_area(&bounds);
         let count = (hi - lo + 1) as u32;
         let split_cost = self.sah.traversal * area + l.cost + r.cost;
-        let leaf_cost = self.sah.intersection * area * self.sah.packs(count) as f32;
+        let leaf_cost = self.sah.leaf_term(area, count);
         if count <= self.max_leaf && leaf_cost <= split_cost {
             // The whole subtree becomes one leaf: none of the pairs below it (splits lo..hi)
             // is emitted, whatever its own node decided. They were all decided before this

@@ -96,7 +96,7 @@ impl Ctx<'_> {
         if nd.is_leaf() {
             self.info.count[i].store(nd.count, Ordering::Relaxed);
             self.info.size[i].store(1, Ordering::Relaxed);
-            return self.sah.intersection * area * self.sah.packs(nd.count) as f32;
+            return self.sah.leaf_term(area, nd.count);
         }
         let (l, r) = (nd.first, nd.first + 1);
         let (cl, cr) = if depth < PARALLEL_DEPTH {
@@ -107,7 +107,7 @@ impl Ctx<'_> {
         let load = |v: &[AtomicU32], k: u32| v[k as usize].load(Ordering::Relaxed);
         let count = load(&self.info.count, l) + load(&self.info.count, r);
         let split_cost = self.sah.traversal * area + cl + cr;
-        let leaf_cost = self.sah.intersection * area * self.sah.packs(count) as f32;
+        let leaf_cost = self.sah.leaf_term(area, count);
         self.info.count[i].store(count, Ordering::Relaxed);
         if count <= self.max_leaf && leaf_cost <= split_cost {
             self.info.size[i].store(1, Ordering::Relaxed);

@@ -418,17 +418,35 @@ pub fn build_bvh2_into(
 /// checks (finite corners, non-zero normal) and the min/max are then one instruction per axis
 /// for all four. The same operations in the same order as `hittable_bounds`, so the same boxes
 /// bit for bit (tested); the bounds of `min + max` are gathered per lane first, so where a
-/// `−0` and a `+0` tie they may keep the other one than the one-at-a-time fold did. Measured (1M-triangle sphere, warm `TriangleBvh::rebuild`, 2-core
-/// Zen 5 EPYC): one triangle at a time 6.7–6.8 ms on one thread and 3.5 on two, four at a time
-/// 3.9–4.0 and 2.2; the whole BVH8 rebuild 58.2–58.5 → 54.7–55.2 ms and 33.8–33.9 → 31.9–32.3
-/// (finiteness then tested as `x − x == 0`; the `|x| < ∞` form here, measured later on a host
-/// running at half that speed: 113.7 / 115.0 → 110.2 / 109.6 ms and 65.5 → 63.4).
+/// `−0` and a `+0` tie they may keep the other one than the one-at-a-time fold did.
+///
+/// Measured (1M-triangle sphere, warm `TriangleBvh::rebuild`, 2-core Zen 5 EPYC): one triangle
+/// at a time 6.7–6.8 ms on one thread and 3.5 on two, four at a time 3.9–4.0 and 2.2; the whole
+/// BVH8 rebuild 58.2–58.5 → 54.7–55.2 ms and 33.8–33.9 → 31.9–32.3 (finiteness then tested as
+/// `x − x == 0`; the `|x| < ∞` form here, measured later on a host running at half that speed:
+/// 113.7 / 115.0 → 110.2 / 109.6 ms and 65.5 → 63.4).
 pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> Option<Aabb> {
     use envoy_math::{Float, Lane, Mask, Vec3};
     use simd_box::F4;
+    type V = Vec3<F4>;
     const CHUNK: usize = 1 << 14;
+    // Lane-wise `if a < b { a } else { b }` (and `>`): `Aabb::union_finite`'s rule, so that
+    // the boxes are `hittable_bounds`' bit for bit.
+    let lo = |a: V, b: V| V::new(a.x.fast_min(b.x), a.y.fast_min(b.y), a.z.fast_min(b.z));
+    let hi = |a: V, b: V| V::new(a.x.fast_max(b.x), a.y.fast_max(b.y), a.z.fast_max(b.z));
+    // The four lanes' boxes.
+    let lane_boxes = |min: V, max: V| -> [Aabb; 4] {
+        let (lx, ly, lz) = (min.x.to_array(), min.y.to_array(), min.z.to_array());
+        let (hx, hy, hz) = (max.x.to_array(), max.y.to_array(), max.z.to_array());
+        std::array::from_fn(|j| {
+            Aabb::new(
+                Vec3::new(lx[j], ly[j], lz[j]),
+                Vec3::new(hx[j], hy[j], hz[j]),
+            )
+        })
+    };
     /// Per chunk: the lane-wise bounds of `min + max`, and whether every box was valid.
-    type Sums = (Vec3<F4>, Vec3<F4>, bool);
+    type Sums = (V, V, bool);
     let init = || -> Sums {
         (
             Vec3::splat(F4::splat(f32::INFINITY)),
@@ -437,7 +455,7 @@ pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> O
         )
     };
     let n = mesh.triangle_count();
-    let (lo, hi, ok) = crate::memory::par_fill_groups::<Aabb, Sums, 4>(
+    let (sum_lo, sum_hi, ok) = crate::memory::par_fill_groups::<Aabb, Sums, 4>(
         boxes,
         n,
         CHUNK,
@@ -448,82 +466,40 @@ pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> O
             let corner = |c: usize| {
                 let lanes =
                     |f: fn(Vec3) -> f32| F4::from_array(std::array::from_fn(|j| f(t[j][c])));
-                Vec3::new(lanes(|p| p.x), lanes(|p| p.y), lanes(|p| p.z))
+                V::new(lanes(|p| p.x), lanes(|p| p.y), lanes(|p| p.z))
             };
             let (a, b, c) = (corner(0), corner(1), corner(2));
             let zero = F4::splat(0.0);
             // `|x| < ∞` fails for an infinite or NaN `x`.
             let inf = F4::splat(f32::INFINITY);
-            let finite = |p: Vec3<F4>| {
-                p.x.abs().simd_lt(inf) & p.y.abs().simd_lt(inf) & p.z.abs().simd_lt(inf)
-            };
+            let finite =
+                |p: V| p.x.abs().simd_lt(inf) & p.y.abs().simd_lt(inf) & p.z.abs().simd_lt(inf);
             let normal = (b - a).cross(c - a);
             let hittable = finite(a)
                 & finite(b)
                 & finite(c)
                 & (normal.x.simd_ne(zero) | normal.y.simd_ne(zero) | normal.z.simd_ne(zero));
-            let lo = Vec3::new(
-                a.x.fast_min(b.x).fast_min(c.x),
-                a.y.fast_min(b.y).fast_min(c.y),
-                a.z.fast_min(b.z).fast_min(c.z),
-            );
-            let hi = Vec3::new(
-                a.x.fast_max(b.x).fast_max(c.x),
-                a.y.fast_max(b.y).fast_max(c.y),
-                a.z.fast_max(b.z).fast_max(c.z),
-            );
-            let s = lo + hi;
-            *sum_lo = Vec3::new(
-                sum_lo.x.fast_min(s.x),
-                sum_lo.y.fast_min(s.y),
-                sum_lo.z.fast_min(s.z),
-            );
-            *sum_hi = Vec3::new(
-                sum_hi.x.fast_max(s.x),
-                sum_hi.y.fast_max(s.y),
-                sum_hi.z.fast_max(s.z),
-            );
+            let (min, max) = (lo(lo(a, b), c), hi(hi(a, b), c));
+            let s = min + max;
+            (*sum_lo, *sum_hi) = (lo(*sum_lo, s), hi(*sum_hi, s));
             let mask = hittable.bitmask();
             *ok &= mask == 0b1111;
-            let (lx, ly, lz) = (lo.x.to_array(), lo.y.to_array(), lo.z.to_array());
-            let (hx, hy, hz) = (hi.x.to_array(), hi.y.to_array(), hi.z.to_array());
+            let made = lane_boxes(min, max);
             std::array::from_fn(|j| {
                 if mask & (1 << j) != 0 {
-                    Aabb::new(
-                        Vec3::new(lx[j], ly[j], lz[j]),
-                        Vec3::new(hx[j], hy[j], hz[j]),
-                    )
+                    made[j]
                 } else {
                     Aabb::EMPTY
                 }
             })
         },
-        |a, b| {
-            let lo = Vec3::new(
-                a.0.x.fast_min(b.0.x),
-                a.0.y.fast_min(b.0.y),
-                a.0.z.fast_min(b.0.z),
-            );
-            let hi = Vec3::new(
-                a.1.x.fast_max(b.1.x),
-                a.1.y.fast_max(b.1.y),
-                a.1.z.fast_max(b.1.z),
-            );
-            (lo, hi, a.2 && b.2)
-        },
+        |a, b| (lo(a.0, b.0), hi(a.1, b.1), a.2 && b.2),
     );
-    if !ok {
-        return None;
-    }
-    // The four lanes' bounds into one box.
-    let (lx, ly, lz) = (lo.x.to_array(), lo.y.to_array(), lo.z.to_array());
-    let (hx, hy, hz) = (hi.x.to_array(), hi.y.to_array(), hi.z.to_array());
-    Some((0..4).fold(Aabb::EMPTY, |s, j| {
-        s.union_finite(Aabb::new(
-            Vec3::new(lx[j], ly[j], lz[j]),
-            Vec3::new(hx[j], hy[j], hz[j]),
-        ))
-    }))
+    ok.then(|| {
+        lane_boxes(sum_lo, sum_hi)
+            .into_iter()
+            .fold(Aabb::EMPTY, Aabb::union_finite)
+    })
 }
 
 /// As [`build_bvh2_into`]; `all_valid` is [`collect_boxes`]'s answer for `boxes` (or `None`

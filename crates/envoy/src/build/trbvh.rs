@@ -175,7 +175,7 @@ impl Pass {
         let area = half_area(&me.bounds);
         if me.is_leaf() {
             return Aux {
-                cost: self.sah.intersection * area * self.sah.packs(me.count) as f32,
+                cost: self.sah.leaf_term(area, me.count),
                 count: me.count,
                 height: 1,
             };
@@ -224,7 +224,7 @@ impl Pass {
     /// The cost of a node: as a leaf when allowed and cheaper, else `split_cost`.
     #[inline(always)]
     fn best_of(&self, area: f32, count: u32, split_cost: f32) -> f32 {
-        let leaf = self.sah.intersection * area * self.sah.packs(count) as f32;
+        let leaf = self.sah.leaf_term(area, count);
         if count <= self.max_leaf && leaf <= split_cost {
             leaf
         } else {

@@ -49,6 +49,14 @@ impl SahCost {
         }
     }
 
+    /// The SAH term of a leaf of `n` primitives whose box has half-area `area`:
+    /// `C_isect · area · ⌈n / P⌉`, multiplied in that order (the bottom-up builders all use
+    /// it, so that their costs agree bit for bit).
+    #[inline(always)]
+    pub(crate) fn leaf_term(&self, area: f32, n: u32) -> f32 {
+        self.intersection * area * self.packs(n) as f32
+    }
+
     /// A leaf's cost per unit of its area: `C_isect · ⌈n / P⌉`.
     #[inline(always)]
     pub fn leaf_cost(&self, n: u32) -> f32 {

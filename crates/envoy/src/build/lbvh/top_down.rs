@@ -258,7 +258,7 @@ impl<K: LbvhKey, D: CollapseDp> Subtree<'_, K, D> {
                 let area = half_area(&bounds);
                 let count = (k - top.lo + 1) as u32;
                 let split_cost = c.sah.traversal * area + top.left.sub.cost + cur.sub.cost;
-                let leaf_cost = c.sah.intersection * area * c.sah.packs(count) as f32;
+                let leaf_cost = c.sah.leaf_term(area, count);
                 if count <= c.max_leaf && leaf_cost <= split_cost {
                     // The whole subtree becomes one leaf: drop every pair written below it.
                     out.truncate(top.start);

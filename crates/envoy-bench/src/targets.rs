@@ -226,15 +226,22 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
     for (mesh, t) in cases(rows) {
         let get = |peer: &str| find(rows, mesh, t, peer);
         let case = (mesh, t);
-        // Issue 4: the LBVH at twice the speed of Embree's Morton builder.
-        if let (Some(a), Some(b)) = (get("envoy-lbvh"), get("embree-low")) {
-            out.push(build_check(
-                4,
-                "LBVH build vs Embree LOW",
-                a,
-                b,
-                Bar::AtLeast(2.0),
-            ));
+        // Issue 4: the LBVH (and the Morton builder, its fast variant) at twice the speed of
+        // Embree's Morton builder, and at 25 / 40 Mprims/s on one / two threads.
+        for (ours, name) in [("envoy-lbvh", "LBVH"), ("envoy-morton", "Morton builder")] {
+            let Some(a) = get(ours) else { continue };
+            if let Some(b) = get("embree-low") {
+                let what = format!("{name} build vs Embree LOW");
+                out.push(build_check(4, &what, a, b, Bar::AtLeast(2.0)));
+            }
+            let bar = match t {
+                1 => Some(25.0),
+                2 => Some(40.0),
+                _ => None,
+            };
+            if let Some(bar) = bar {
+                out.push(rate_check(4, format!("{ours} build, Mprims/s"), a, bar));
+            }
         }
         // Issue 8: binned and sbvh builds and traces against Embree MEDIUM and HIGH.
         for (ours, theirs, bar) in [
@@ -312,15 +319,16 @@ pub fn checks(rows: &[Row]) -> Vec<Check> {
             out.push(trace_check(7, what, case, r, Bar::AtLeast(1.25)));
         }
     }
-    // Issue 4: the LBVH's speed-up from one thread to two.
-    for (mesh, _) in mesh_list(rows) {
-        if let (Some(a), Some(b)) = (
-            find(rows, mesh, 1, "envoy-lbvh"),
-            find(rows, mesh, 2, "envoy-lbvh"),
-        ) {
+    // Issue 4: the LBVH's (and the Morton builder's) speed-up from one thread to two.
+    for ((mesh, _), (ours, what)) in mesh_list(rows).into_iter().flat_map(|m| {
+        [
+            (m, ("envoy-lbvh", "LBVH build speed-up")),
+            (m, ("envoy-morton", "Morton builder build speed-up")),
+        ]
+    }) {
+        if let (Some(a), Some(b)) = (find(rows, mesh, 1, ours), find(rows, mesh, 2, ours)) {
             let x = a.build_ms() / b.build_ms();
             let detail = format!("{:.1} → {:.1} ms", a.build_ms(), b.build_ms());
-            let what = "LBVH build speed-up";
             out.push(Check::new(
                 4,
                 what,
@@ -411,6 +419,7 @@ mod tests {
             row("embree-medium-p16", 1, 300.0, &sets(60.0, 60.0)),
             row("envoy-sah", 1, 1000.0, &sets(90.0, 100.0)),
             row("envoy-lbvh-morton64", 1, 200.0, &sets(95.0, 120.0)),
+            row("envoy-morton", 1, 20.0, &sets(120.0, 120.0)),
         ];
         let c = checks(&rows);
         let get = |issue: u32, what: &str| {
@@ -421,6 +430,13 @@ mod tests {
         // 25 vs 10 Mprims/s.
         let lbvh = get(4, "LBVH build vs");
         assert!((lbvh.value - 2.5).abs() < 1e-9 && lbvh.met);
+        // 25 Mprims/s on one thread: just the bar; the Morton builder's 50, 5× Embree LOW.
+        let rate = get(4, "envoy-lbvh build, Mprims/s");
+        assert!((rate.value - 25.0).abs() < 1e-9 && rate.met);
+        let morton = get(4, "Morton builder build vs");
+        assert!((morton.value - 5.0).abs() < 1e-9 && morton.met);
+        let rate = get(4, "envoy-morton build, Mprims/s");
+        assert!((rate.value - 50.0).abs() < 1e-9 && rate.met);
         // 40 → 25 ms: 1.6×, below 1.8.
         let up = get(4, "LBVH build speed-up");
         assert!((up.value - 1.6).abs() < 1e-9 && !up.met && up.threads == "1→2");
@@ -467,6 +483,6 @@ mod tests {
                 && md.contains("| 4 | LBVH build vs Embree LOW | m | 1 | 2.50 | ≥ 2 | yes |"),
             "{md}"
         );
-        assert!(markdown(&rows[..1]).is_empty());
+        assert!(markdown(&rows[1..2]).is_empty());
     }
 }

@@ -23,6 +23,7 @@ pub mod binned;
 pub mod lbvh;
 pub(crate) mod leaf_collapse;
 pub mod morton;
+pub(crate) mod morton_wide;
 pub mod ploc;
 pub mod radix_sort;
 pub mod sah;
@@ -61,6 +62,9 @@ pub enum Builder {
     /// Spatial-split BVH after Stich et al. 2009 ([`sbvh`]): triangles that cross a split
     /// plane are clipped and referenced from both sides.
     Sbvh,
+    /// Morton-code splits straight into wide nodes, with no SAH and no binary tree
+    /// (`morton_wide`): the fastest build, for scenes rebuilt every frame.
+    Morton,
 }
 
 impl Builder {
@@ -72,6 +76,7 @@ impl Builder {
         Builder::Ploc,
         Builder::Trbvh,
         Builder::Sbvh,
+        Builder::Morton,
     ];
 
     /// The builder used when none is named: the best one available — `binned`, whose trees
@@ -90,6 +95,7 @@ impl Builder {
             Builder::Ploc => "ploc",
             Builder::Trbvh => "trbvh",
             Builder::Sbvh => "sbvh",
+            Builder::Morton => "morton",
         }
     }
 
@@ -133,7 +139,8 @@ pub struct BuildOptions {
     /// Deepest tree (in nodes, root = 1). At this depth a node becomes a leaf whatever its size.
     /// At most [`MAX_DEPTH`].
     pub max_depth: u32,
-    /// SAH constants used to decide splits and leaves. [`BuildOptions::with_builder`] picks
+    /// SAH constants used to decide splits and leaves (by every builder but
+    /// [`Builder::Morton`], which splits at Morton-code bits alone). [`BuildOptions::with_builder`] picks
     /// them per builder (the LBVH's are [`lbvh::LBVH_SAH`]); [`BuildOptions::default`] and a
     /// struct update from it have the textbook ones, [`SahCost::default`].
     pub sah: SahCost,
@@ -222,6 +229,7 @@ pub struct BuildScratch {
     lbvh: lbvh::LbvhScratch,
     binned: binned::BinnedScratch,
     trbvh: trbvh::TrbvhScratch,
+    morton: morton_wide::MortonScratch,
     /// The wide collapse (width and options) the builds are asked to solve as they go.
     collapse_request: Option<(usize, CollapseOptions)>,
 }
@@ -247,6 +255,7 @@ impl BuildScratch {
             + self.lbvh.held_bytes()
             + self.binned.held_bytes()
             + self.trbvh.held_bytes()
+            + self.morton.held_bytes()
     }
 }
 
@@ -348,6 +357,37 @@ fn build_lbvh(
     let mut timings = lbvh::build_into(boxes, ids, &sums, options, &mut scratch.lbvh, out);
     timings.morton_ms += bounds_ms;
     timings
+}
+
+/// The Morton builder ([`Builder::Morton`]) over `mesh`'s triangles (`boxes[i]` is triangle
+/// `i`'s box, `all_valid` as for [`build_bvh2_into_checked`]): a `W`-wide tree and its packs
+/// of four, straight from the keys, into `tree` and `packs`. Returns how many triangles it
+/// holds.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn build_morton_wide<const W: usize>(
+    mesh: &TriangleMesh<'_>,
+    boxes: &[Aabb],
+    all_valid: Option<Aabb>,
+    options: &BuildOptions,
+    scratch: &mut BuildScratch,
+    tree: &mut crate::bvh::WideBvh<W>,
+    packs: &mut Vec<crate::intersect::TrianglePack<4>>,
+) -> Result<usize, crate::bvh::CollapseError> {
+    let options = options.clamped();
+    let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+    let n = ids.map_or(boxes.len(), <[u32]>::len);
+    let leaf = options.max_leaf_size;
+    morton_wide::build::<W>(
+        mesh,
+        boxes,
+        ids,
+        &sums,
+        leaf,
+        &mut scratch.morton,
+        tree,
+        packs,
+    )?;
+    Ok(n)
 }
 
 /// The PLOC entry point (valid primitives as for the LBVH); falls back to the binned builder
@@ -556,6 +596,12 @@ fn build_tree(
             build_trbvh(boxes, all_valid, &options, scratch, out);
             return out.prim_indices.len();
         }
+        Builder::Morton => {
+            let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+            let leaf = options.max_leaf_size;
+            morton_wide::build_bvh2(boxes, ids, &sums, leaf, &mut scratch.morton, out);
+            return out.prim_indices.len();
+        }
         Builder::Sah | Builder::Binned | Builder::Sbvh => {}
     }
     collect_valid_ids(boxes, &mut scratch.ids);
@@ -629,7 +675,7 @@ mod tests {
         let err = "nope".parse::<Builder>().unwrap_err();
         assert!(
             err.to_string()
-                .contains("available: sah, binned, lbvh, ploc, trbvh, sbvh")
+                .contains("available: sah, binned, lbvh, ploc, trbvh, sbvh, morton")
         );
     }
 
@@ -643,7 +689,8 @@ mod tests {
             pack_width: 4,
             ..SahCost::default()
         };
-        for &builder in Builder::ALL {
+        // The Morton builder makes no surface-area choice.
+        for &builder in Builder::ALL.iter().filter(|&&b| b != Builder::Morton) {
             let build = |sah| {
                 build_bvh2(
                     &boxes,

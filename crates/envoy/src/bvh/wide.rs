@@ -11,6 +11,7 @@
 //! (`u32::MAX` marks padding), where `P` is the pack width chosen at collapse time. The tree is
 //! made from any [`super::Bvh2`] by [`super::collapse`].
 
+use super::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Float};
 
 /// A reference from a wide node's slot to what is below it: a node, a leaf (a run of packs),
@@ -125,6 +126,14 @@ impl<const W: usize> WideNode<W> {
             .filter(|c| **c != ChildRef::EMPTY)
             .count()
     }
+}
+
+/// A node's used slots, in order: each child's box and reference.
+fn used_slots<const W: usize>(node: &WideNode<W>) -> Vec<(Aabb, ChildRef)> {
+    (0..W)
+        .filter(|&i| node.children[i] != ChildRef::EMPTY)
+        .map(|i| (node.child_bounds(i), node.children[i]))
+        .collect()
 }
 
 /// One of a wide node's six rows of planes: a `side` (0 = min corners, 1 = max corners) and an
@@ -244,6 +253,49 @@ pub struct WideBvhStats {
 }
 
 impl<const W: usize> WideBvh<W> {
+    /// The binary tree with the same leaves: each node's used slots made a balanced binary
+    /// subtree in slot order, each leaf one binary leaf over its packs' primitives (in pack
+    /// order). For the statistics of a wide tree built with no binary tree behind it
+    /// ([`crate::Builder::Morton`]).
+    pub fn to_bvh2(&self) -> Bvh2 {
+        let mut out = Bvh2::empty();
+        if let Some(root) = self.nodes.first() {
+            out.nodes.push(Bvh2Node::leaf(Aabb::EMPTY, 0, 1)); // the root, set below
+            let slots = used_slots(root);
+            self.expand(&slots, 0, &mut out);
+        }
+        out
+    }
+
+    /// Makes binary node `at` of `out` a subtree over `slots` (at least one).
+    fn expand(&self, slots: &[(Aabb, ChildRef)], at: usize, out: &mut Bvh2) {
+        if let [(bounds, child)] = *slots {
+            if child.is_leaf() {
+                let (first, count) = child.packs();
+                let p = self.pack_width;
+                let start = out.prim_indices.len();
+                out.prim_indices.extend(
+                    self.pack_prims[first * p..(first + count) * p]
+                        .iter()
+                        .filter(|&&id| id != u32::MAX),
+                );
+                let n = out.prim_indices.len() - start;
+                out.nodes[at] = Bvh2Node::leaf(bounds, start as u32, n as u32);
+            } else {
+                let inner = used_slots(&self.nodes[child.index()]);
+                self.expand(&inner, at, out);
+            }
+            return;
+        }
+        let bounds = slots.iter().fold(Aabb::EMPTY, |b, s| b.union(s.0));
+        let first = out.nodes.len();
+        out.nodes[at] = Bvh2Node::internal(bounds, first as u32);
+        out.nodes.extend([Bvh2Node::leaf(Aabb::EMPTY, 0, 1); 2]);
+        let (left, right) = slots.split_at(slots.len() / 2);
+        self.expand(left, first, out);
+        self.expand(right, first + 1, out);
+    }
+
     /// Packs in the tree.
     pub fn pack_count(&self) -> usize {
         self.pack_prims

@@ -96,15 +96,34 @@ impl<const N: usize> TrianglePack<N> {
     /// ends the list (the lanes from there on are padding). [`TrianglePack::new`] without the
     /// staging copy of the triangles: the wide layouts write every pack of a build through it.
     #[inline(always)]
-    pub(crate) fn gather(ids: &[u32; N], triangle: impl Fn(u32) -> [Vec3; 3]) -> Self {
+    pub(crate) fn gather(ids: &[u32; N], triangle: impl FnMut(u32) -> [Vec3; 3]) -> Self {
         let mut pack = Self::padding();
+        pack.fill(ids, triangle);
+        pack
+    }
+
+    /// [`TrianglePack::gather`] straight into `slot`: a pack built in a local and then stored
+    /// is copied once more, 192 bytes for `N = 4` (a `memmove` call per pack).
+    #[inline(always)]
+    pub(crate) fn gather_into<'a>(
+        slot: &'a mut std::mem::MaybeUninit<Self>,
+        ids: &[u32; N],
+        triangle: impl FnMut(u32) -> [Vec3; 3],
+    ) -> &'a mut Self {
+        let pack = slot.write(Self::padding());
+        pack.fill(ids, triangle);
+        pack
+    }
+
+    /// Sets the lanes of `ids` (up to the first `u32::MAX`) in a pack of padding.
+    #[inline(always)]
+    fn fill(&mut self, ids: &[u32; N], mut triangle: impl FnMut(u32) -> [Vec3; 3]) {
         for (lane, &id) in ids.iter().enumerate() {
             if id == u32::MAX {
                 break;
             }
-            pack.set_lane(lane, triangle(id), id);
+            self.set_lane(lane, triangle(id), id);
         }
-        pack
     }
 
     /// A pack of padding lanes only.

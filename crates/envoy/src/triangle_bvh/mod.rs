@@ -3,7 +3,9 @@
 mod packets;
 pub(crate) mod wide;
 
-use crate::build::{BuildOptions, BuildScratch, build_bvh2_into_checked, collect_boxes};
+use crate::build::{
+    BuildOptions, BuildScratch, Builder, build_bvh2_into_checked, build_morton_wide, collect_boxes,
+};
 use crate::bvh::{Bvh2, BvhStats, CollapseOptions, Layout, WideBvhStats};
 use crate::cluster::{ClusterStats, ClusteredTriangles, Partition};
 use crate::intersect::WatertightRay;
@@ -13,6 +15,7 @@ use crate::traverse::{
 use crate::{Hit, Ray, TriangleMesh};
 use envoy_math::{Aabb, AvailableIsa, Vec3};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 use wide::{QuantizedTriangles, WideTriangles};
 
 /// Rays per rayon task in the batch queries: large enough to amortise scheduling, small
@@ -42,6 +45,11 @@ pub struct TriangleBvh {
     options: BuildOptions,
     isa: AvailableIsa,
     scratch: BuildScratch,
+    /// True when the Morton builder made the wide layout straight from its keys, with no
+    /// binary tree (`bvh` is then empty, see [`TriangleBvh::bvh`]).
+    straight: bool,
+    /// For a `straight` tree, its binary form, made on first use.
+    expanded: OnceLock<Bvh2>,
 }
 
 /// What traversal reads, per layout.
@@ -70,6 +78,8 @@ impl Clone for TriangleBvh {
             options: self.options,
             isa: self.isa,
             scratch: BuildScratch::default(),
+            straight: self.straight,
+            expanded: self.expanded.clone(),
         }
     }
 }
@@ -92,6 +102,8 @@ impl TriangleBvh {
             options: *options,
             isa: AvailableIsa::from_env(),
             scratch: BuildScratch::default(),
+            straight: false,
+            expanded: OnceLock::new(),
         };
         bvh.rebuild(mesh);
         bvh
@@ -101,6 +113,8 @@ impl TriangleBvh {
     /// the same options, reusing the previous build's buffers where the layout allows (see the
     /// type's documentation).
     pub fn rebuild(&mut self, mesh: &TriangleMesh<'_>) {
+        self.straight = false;
+        self.expanded = OnceLock::new();
         let mut boxes = std::mem::take(&mut self.scratch.boxes);
         // The boxes, and in the same pass the check (and centre bounds) the LBVH needs.
         let all_valid = collect_boxes(mesh, &mut boxes);
@@ -112,6 +126,12 @@ impl TriangleBvh {
                 return;
             }
             boxes = std::mem::take(&mut self.scratch.boxes);
+        }
+        if self.options.builder == Builder::Morton
+            && self.rebuild_morton_wide(mesh, &boxes, all_valid)
+        {
+            self.scratch.boxes = boxes;
+            return;
         }
         let collapse = CollapseOptions {
             unique_prims: !self.options.builder.splits_primitives(),
@@ -196,6 +216,96 @@ impl TriangleBvh {
         };
     }
 
+    /// The Morton builder's wide layouts, made straight from its keys with no binary tree
+    /// ([`crate::build::morton_wide`]), into the previous tree's memory where the layout is
+    /// the same. False, with nothing built, for the binary layouts and for a tree too large
+    /// for the wide layouts' references.
+    fn rebuild_morton_wide(
+        &mut self,
+        mesh: &TriangleMesh<'_>,
+        boxes: &[Aabb],
+        all_valid: Option<Aabb>,
+    ) -> bool {
+        fn build<const W: usize>(
+            this: &mut TriangleBvh,
+            mesh: &TriangleMesh<'_>,
+            boxes: &[Aabb],
+            all_valid: Option<Aabb>,
+            mut w: WideTriangles<W, 4>,
+        ) -> Option<WideTriangles<W, 4>> {
+            let (tree, packs) = (&mut w.tree, &mut w.packs);
+            let n = build_morton_wide::<W>(
+                mesh,
+                boxes,
+                all_valid,
+                &this.options,
+                &mut this.scratch,
+                tree,
+                packs,
+            )
+            .ok()?;
+            this.triangles = n;
+            Some(w)
+        }
+        let previous = std::mem::replace(
+            &mut self.storage,
+            Storage::Bvh2 {
+                tris: Vec::new(),
+                stackless: None,
+            },
+        );
+        let storage = match (self.options.layout, previous) {
+            (Layout::Bvh2 | Layout::Bvh2Stackless, previous) => {
+                self.storage = previous;
+                return false;
+            }
+            (Layout::Bvh4, previous) => {
+                let w = match previous {
+                    Storage::Bvh4(w) => w,
+                    _ => WideTriangles::empty(),
+                };
+                build(self, mesh, boxes, all_valid, w).map(Storage::Bvh4)
+            }
+            (Layout::Bvh8, previous) => {
+                let w = match previous {
+                    Storage::Bvh8(w) => w,
+                    _ => WideTriangles::empty(),
+                };
+                build(self, mesh, boxes, all_valid, w).map(Storage::Bvh8)
+            }
+            (Layout::Bvh8q, _) => {
+                build(self, mesh, boxes, all_valid, WideTriangles::empty()).map(|w| {
+                    // The compressed nodes' boxes are not exact: the binary form is made
+                    // now, from the exact ones.
+                    let _ = self.expanded.set(w.tree.to_bvh2());
+                    Storage::Bvh8q(QuantizedTriangles::from_wide(w))
+                })
+            }
+        };
+        let Some(storage) = storage else {
+            return false;
+        };
+        self.storage = storage;
+        self.bvh.nodes.clear();
+        self.bvh.prim_indices.clear();
+        self.straight = true;
+        true
+    }
+
+    /// The binary tree behind the layout: the builder's, or for a `straight` one its wide
+    /// tree's binary form, made now if not yet.
+    fn binary(&self) -> &Bvh2 {
+        if !self.straight {
+            return &self.bvh;
+        }
+        self.expanded.get_or_init(|| match &self.storage {
+            Storage::Bvh4(w) => w.tree.to_bvh2(),
+            Storage::Bvh8(w) => w.tree.to_bvh2(),
+            // Set when it was built; anything else has a binary tree.
+            _ => Bvh2::empty(),
+        })
+    }
+
     /// Partitions `mesh` (its boxes are in `scratch.boxes`) and builds the tree over clusters;
     /// `None` when it is too large for the wide layout.
     fn build_clustered(&mut self, mesh: &TriangleMesh<'_>) -> Option<ClusteredTriangles> {
@@ -245,9 +355,12 @@ impl TriangleBvh {
 
     /// The binary tree the builder made (the wide layouts are collapsed from it). For a tree
     /// over clusters ([`BuildOptions::partition`]) its primitives are the clusters, numbered as
-    /// the partition made them.
+    /// the partition made them. The Morton builder makes its wide layouts with no binary tree
+    /// ([`crate::Builder::Morton`]): for those this is the wide tree's binary form
+    /// ([`crate::bvh::WideBvh::to_bvh2`]), made on the first call (or by
+    /// [`TriangleBvh::stats`]).
     pub fn bvh(&self) -> &Bvh2 {
-        &self.bvh
+        self.binary()
     }
 
     /// The options it was built with.
@@ -315,7 +428,11 @@ impl TriangleBvh {
 
     /// Bounds of every triangle in the tree.
     pub fn bounds(&self) -> Aabb {
-        self.bvh.bounds()
+        match &self.storage {
+            Storage::Bvh4(w) if self.straight => w.tree.bounds,
+            Storage::Bvh8(w) if self.straight => w.tree.bounds,
+            _ => self.binary().bounds(),
+        }
     }
 
     /// Statistics of the binary tree; `memory_bytes` is what queries read: for the binary
@@ -324,14 +441,23 @@ impl TriangleBvh {
     pub fn stats(&self) -> BvhStats {
         BvhStats {
             memory_bytes: self.layout_bytes(),
-            ..self.bvh.stats()
+            ..self.binary().stats()
         }
     }
 
-    /// Bytes of the binary tree's node and index arrays.
+    /// Bytes of the binary tree's node and index arrays (for a `straight` tree, those of its
+    /// binary form once made).
     fn tree_bytes(&self) -> usize {
-        std::mem::size_of_val(self.bvh.nodes.as_slice())
-            + std::mem::size_of_val(self.bvh.prim_indices.as_slice())
+        let bvh = if self.straight {
+            match self.expanded.get() {
+                Some(b) => b,
+                None => return 0,
+            }
+        } else {
+            &self.bvh
+        };
+        std::mem::size_of_val(bvh.nodes.as_slice())
+            + std::mem::size_of_val(bvh.prim_indices.as_slice())
     }
 
     /// [`BvhStats::memory_bytes`] of [`TriangleBvh::stats`], without the walk over the tree

@@ -57,6 +57,20 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
         Ok(wide)
     }
 
+    /// An empty tree, to build into.
+    pub(crate) fn empty() -> Self {
+        Self {
+            tree: WideBvh {
+                nodes: Vec::new(),
+                pack_width: P,
+                pack_prims: Vec::new(),
+                bounds: envoy_math::Aabb::EMPTY,
+            },
+            packs: Vec::new(),
+            scratch: CollapseScratch::default(),
+        }
+    }
+
     /// [`Self::new`] into this one's memory: a rebuild every frame writes into pages it
     /// already has (fresh ones cost the kernel a clearing first).
     pub(crate) fn rebuild(
@@ -174,17 +188,23 @@ impl<const W: usize, const P: usize> QuantizedTriangles<W, P> {
         options: &CollapseOptions,
         solved: Option<SolvedTable<'_>>,
     ) -> Result<Self, CollapseError> {
-        let wide = WideTriangles::<W, P>::new(bvh, mesh, options, solved)?;
+        Ok(Self::from_wide(WideTriangles::<W, P>::new(
+            bvh, mesh, options, solved,
+        )?))
+    }
+
+    /// Compresses the nodes of `wide` and keeps its packs.
+    pub(crate) fn from_wide(wide: WideTriangles<W, P>) -> Self {
         let nodes = quantize(&wide.tree);
         let stats = WideBvhStats {
             node_bytes: std::mem::size_of_val(nodes.as_slice()),
             ..wide.tree.stats()
         };
-        Ok(Self {
+        Self {
             nodes,
             packs: wide.packs,
             stats,
-        })
+        }
     }
 
     /// Bytes of nodes and packs.

@@ -1,0 +1,602 @@
+//! The Morton builder (`--builder morton`): Morton-code splits straight into wide nodes and
+//! triangle packs, with no binary tree in between, for scenes rebuilt every frame.
+//!
+//! This is the construction of Embree's low-quality builder (`RTC_BUILD_QUALITY_LOW`; see
+//! Wald et al., "Embree: A Kernel Framework for Efficient CPU Ray Tracing", SIGGRAPH 2014,
+//! §5.2) and of Lauterbach et al.'s LBVH ("Fast BVH Construction on GPUs", EG 2009): sort the
+//! primitives along the Z-curve (the LBVH's keys and radix sort, [`super::lbvh`]), then build
+//! top-down over the sorted keys, splitting a range where its keys' highest differing bit
+//! flips — the spatial median of the range's Morton cell, found by one binary search. A wide
+//! node is made by splitting its range, then repeatedly its largest part, until it has `W`
+//! parts or no part holds more than a leaf's worth; each part is a leaf (its triangles copied
+//! into packs of 4 on the spot) or the next node. Boxes are made on the way back up, the
+//! leaves' from the triangles' own corners as they are copied, so the per-triangle boxes are
+//! never read after the keys are made.
+//!
+//! Against [`super::lbvh`] (Karras's radix tree, its SAH leaf collapse, and the SAH-optimal
+//! wide collapse of [`crate::bvh::collapse()`]), the tree has no surface-area choices at all:
+//! it builds in one pass over the keys and traces slower (see the crate's benchmark notes).
+//!
+//! Parallelism is over subtrees: the top of the tree is planned serially down to ranges of
+//! at most [`TASK_PRIMS`] primitives, whose node and pack counts are then counted in
+//! parallel (a walk over the same splits, without boxes or copies), so that each subtree is
+//! written in parallel straight into its own part of the output. The plan does not depend on
+//! the thread count, so every thread count gives the same tree, laid out the same.
+
+use super::lbvh::{LbvhKey, sort_keys};
+use crate::TriangleMesh;
+use crate::bvh::{ChildRef, CollapseError, WideBvh, WideNode};
+use crate::intersect::TrianglePack;
+use crate::memory::reserve_huge;
+use envoy_math::{Aabb, Vec3};
+use rayon::prelude::*;
+use std::mem::MaybeUninit;
+
+/// Triangles per pack.
+const PACK: usize = 4;
+
+/// The largest subtree planned serially into one parallel task.
+pub(crate) const TASK_PRIMS: usize = 1 << 14;
+
+/// Working buffers kept from one build to the next.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct MortonScratch {
+    keys: Vec<u64>,
+    keys_tmp: Vec<u64>,
+}
+
+impl MortonScratch {
+    /// Bytes held.
+    pub(crate) fn held_bytes(&self) -> usize {
+        crate::memory::capacity_bytes(&self.keys) + crate::memory::capacity_bytes(&self.keys_tmp)
+    }
+}
+
+/// The first key of the second half of the sorted, strictly increasing `keys` (at least two):
+/// where their highest differing bit turns from 0 to 1.
+#[inline(always)]
+fn split(keys: &[u64]) -> usize {
+    let first = keys[0];
+    let high = (first ^ keys[keys.len() - 1]).high_bit();
+    keys.partition_point(|&k| (k ^ first) < high)
+}
+
+/// The parts of the range `lo..hi` (more than `leaf` keys) that become one wide node's
+/// children, in key order, and how many there are (2 to `W`).
+#[inline(always)]
+fn parts<const W: usize>(keys: &[u64], lo: u32, hi: u32, leaf: u32) -> ([(u32, u32); W], usize) {
+    let mut r = [(0u32, 0u32); W];
+    r[0] = (lo, hi);
+    let mut k = 1;
+    while k < W {
+        // The largest part that is more than a leaf.
+        let (mut best, mut best_n) = (usize::MAX, leaf);
+        for (j, &(a, b)) in r[..k].iter().enumerate() {
+            if b - a > best_n {
+                (best, best_n) = (j, b - a);
+            }
+        }
+        if best == usize::MAX {
+            break;
+        }
+        let (a, b) = r[best];
+        let s = a + split(&keys[a as usize..b as usize]) as u32;
+        r.copy_within(best + 1..k, best + 2);
+        r[best] = (a, s);
+        r[best + 1] = (s, b);
+        k += 1;
+    }
+    (r, k)
+}
+
+/// Packs of a leaf of `n` triangles.
+#[inline(always)]
+fn leaf_packs(n: u32) -> usize {
+    (n as usize).div_ceil(PACK)
+}
+
+/// The parts of one node, as [`parts`] made them: the first key of each of its `k` parts
+/// (the last part ends where the node's range does), and `k`.
+type Parts<const W: usize> = ([u32; W], u32);
+
+/// Appends the parts of every node of the subtree over `lo..hi` (more than `leaf` keys) to
+/// `out`, in pre-order (the order the nodes are written in), and returns its pack count.
+fn plan_subtree<const W: usize>(
+    keys: &[u64],
+    lo: u32,
+    hi: u32,
+    leaf: u32,
+    out: &mut Vec<Parts<W>>,
+) -> usize {
+    let (r, k) = parts::<W>(keys, lo, hi, leaf);
+    let mut starts = [hi; W];
+    for (s, &(a, _)) in starts.iter_mut().zip(&r[..k]) {
+        *s = a;
+    }
+    out.push((starts, k as u32));
+    let mut packs = 0;
+    for &(a, b) in &r[..k] {
+        packs += if b - a <= leaf {
+            leaf_packs(b - a)
+        } else {
+            plan_subtree::<W>(keys, a, b, leaf, out)
+        };
+    }
+    packs
+}
+
+/// One subtree's output: its part of the node, pack and pack-id arrays, and the global
+/// indices of their first entries.
+struct Writer<'a, const W: usize> {
+    keys: &'a [u64],
+    mesh: &'a TriangleMesh<'a>,
+    leaf: u32,
+    /// The subtree's nodes' parts, in pre-order ([`plan_subtree`]).
+    plan: &'a [Parts<W>],
+    nodes: &'a mut [MaybeUninit<WideNode<W>>],
+    packs: &'a mut [MaybeUninit<TrianglePack<PACK>>],
+    prims: &'a mut [MaybeUninit<u32>],
+    node_base: usize,
+    pack_base: usize,
+    next_node: usize,
+    next_pack: usize,
+}
+
+impl<const W: usize> Writer<'_, W> {
+    /// Writes the subtree over `lo..hi` (a node or a leaf) and returns its box and reference.
+    fn subtree(&mut self, lo: u32, hi: u32) -> (Aabb, ChildRef) {
+        if hi - lo <= self.leaf {
+            self.leaf(lo, hi)
+        } else {
+            self.node(lo, hi)
+        }
+    }
+
+    fn node(&mut self, _lo: u32, hi: u32) -> (Aabb, ChildRef) {
+        let me = self.next_node;
+        self.next_node += 1;
+        let (starts, k) = self.plan[me];
+        let k = k as usize;
+        let mut kids = [(Aabb::EMPTY, ChildRef::EMPTY); W];
+        let mut bounds = Aabb::EMPTY;
+        for (j, kid) in kids[..k].iter_mut().enumerate() {
+            let end = if j + 1 < k { starts[j + 1] } else { hi };
+            *kid = self.subtree(starts[j], end);
+            bounds = bounds.union(kid.0);
+        }
+        // Filled in place: a node built in a local is copied once more (256 bytes).
+        let node = self.nodes[me].write(WideNode::EMPTY);
+        for (j, (b, c)) in kids[..k].iter().enumerate() {
+            node.set_child(j, b, *c);
+        }
+        (bounds, ChildRef::node((self.node_base + me) as u32))
+    }
+
+    fn leaf(&mut self, lo: u32, hi: u32) -> (Aabb, ChildRef) {
+        let first = self.next_pack;
+        let packs = leaf_packs(hi - lo);
+        self.next_pack += packs;
+        let (mut min, mut max) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        let positions = self.mesh.positions();
+        let indices = self.mesh.indices();
+        for p in 0..packs {
+            let a = lo as usize + p * PACK;
+            let b = (a + PACK).min(hi as usize);
+            // Ask for the triangles a few packs on (leaves come in key order).
+            prefetch_ahead(self.keys, indices, positions, a);
+            let mut ids = [u32::MAX; PACK];
+            for (slot, k) in ids.iter_mut().zip(&self.keys[a..b]) {
+                *slot = k.id();
+            }
+            let mesh = self.mesh;
+            TrianglePack::gather_into(&mut self.packs[first + p], &ids, |i| {
+                let t = mesh.triangle(i as usize);
+                min = min.min(t[0].min(t[1].min(t[2])));
+                max = max.max(t[0].max(t[1].max(t[2])));
+                t
+            });
+            for (l, &id) in ids.iter().enumerate() {
+                self.prims[(first + p) * PACK + l].write(id);
+            }
+        }
+        (
+            Aabb::new(min, max),
+            ChildRef::leaf((self.pack_base + first) as u32, packs as u32),
+        )
+    }
+}
+
+/// Starts loading the index triples of the triangles 32 keys after `at`, and the corners of
+/// those 16 after it (whose triples were asked for earlier).
+#[inline(always)]
+fn prefetch_ahead(keys: &[u64], indices: &[[u32; 3]], positions: &[[f32; 3]], at: usize) {
+    for k in keys.iter().skip(at + 32).take(PACK) {
+        if let Some(t) = indices.get(k.id() as usize) {
+            envoy_math::prefetch(t);
+        }
+    }
+    for k in keys.iter().skip(at + 16).take(PACK) {
+        if let Some(t) = indices.get(k.id() as usize) {
+            for &v in t {
+                if let Some(x) = positions.get(v as usize) {
+                    envoy_math::prefetch(x);
+                }
+            }
+        }
+    }
+}
+
+/// A child of a planned node: another planned node, or a task's subtree.
+#[derive(Clone, Copy)]
+enum Planned {
+    Top(usize),
+    Task(usize),
+}
+
+/// The serially planned top of the tree: its nodes' children, and the tasks' ranges.
+struct Plan<const W: usize> {
+    top: Vec<([Planned; W], usize)>,
+    tasks: Vec<(u32, u32)>,
+}
+
+impl<const W: usize> Plan<W> {
+    /// Plans a top node over `lo..hi` and, below it, every part larger than a task.
+    fn top(&mut self, keys: &[u64], lo: u32, hi: u32, leaf: u32) -> usize {
+        let me = self.top.len();
+        self.top.push(([Planned::Task(0); W], 0));
+        let (r, k) = if hi - lo <= leaf {
+            let mut r = [(0, 0); W];
+            r[0] = (lo, hi);
+            (r, 1)
+        } else {
+            parts::<W>(keys, lo, hi, leaf)
+        };
+        let mut kids = [Planned::Task(0); W];
+        for (j, &(a, b)) in r[..k].iter().enumerate() {
+            kids[j] = if (b - a) as usize <= TASK_PRIMS {
+                self.tasks.push((a, b));
+                Planned::Task(self.tasks.len() - 1)
+            } else {
+                Planned::Top(self.top(keys, a, b, leaf))
+            };
+        }
+        self.top[me] = (kids, k);
+        me
+    }
+}
+
+/// Builds the `W`-wide tree and its packs over the triangles `ids` of `mesh` (or all of them;
+/// each hittable, with box `boxes[i]`), `centre_sums` bounding `min + max` of those boxes, with
+/// leaves of at most `leaf` triangles, into `tree` and `packs` (whose memory is reused).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn build<const W: usize>(
+    mesh: &TriangleMesh<'_>,
+    boxes: &[Aabb],
+    ids: Option<&[u32]>,
+    centre_sums: &Aabb,
+    leaf: u32,
+    scratch: &mut MortonScratch,
+    tree: &mut WideBvh<W>,
+    packs: &mut Vec<TrianglePack<PACK>>,
+) -> Result<(), CollapseError> {
+    let leaf = leaf.clamp(1, ChildRef::MAX_LEAF_PACKS * PACK as u32);
+    tree.pack_width = PACK;
+    tree.nodes.clear();
+    tree.pack_prims.clear();
+    packs.clear();
+    let n = ids.map_or(boxes.len(), <[u32]>::len);
+    if n == 0 {
+        tree.bounds = Aabb::EMPTY;
+        return Ok(());
+    }
+    let keys = &mut scratch.keys;
+    sort_keys::<u64>(boxes, ids, centre_sums, keys, &mut scratch.keys_tmp);
+    let keys = &keys[..];
+    let n = n as u32;
+
+    // The plan: a lone subtree, or top nodes down to subtrees of at most a task's size.
+    let mut plan = Plan::<W> {
+        top: Vec::new(),
+        tasks: Vec::new(),
+    };
+    if n > leaf && n as usize <= TASK_PRIMS {
+        plan.tasks.push((0, n));
+    } else {
+        plan.top(keys, 0, n, leaf);
+    }
+    // Each task's nodes' parts, and so its node and pack counts.
+    let task_plans: Vec<(Vec<Parts<W>>, usize)> = plan
+        .tasks
+        .par_iter()
+        .with_max_len(1)
+        .map(|&(lo, hi)| {
+            let mut parts = Vec::new();
+            let packs = if hi - lo <= leaf {
+                leaf_packs(hi - lo)
+            } else {
+                plan_subtree::<W>(keys, lo, hi, leaf, &mut parts)
+            };
+            (parts, packs)
+        })
+        .collect();
+    let counts: Vec<(usize, usize)> = task_plans.iter().map(|(p, k)| (p.len(), *k)).collect();
+    let top_nodes = plan.top.len();
+    let node_total = top_nodes + counts.iter().map(|c| c.0).sum::<usize>();
+    let pack_total: usize = counts.iter().map(|c| c.1).sum();
+    if node_total > ChildRef::MAX_NODES as usize || pack_total > ChildRef::MAX_PACKS as usize {
+        return Err(CollapseError::TooLarge(pack_total));
+    }
+    reserve_huge(&mut tree.nodes, node_total);
+    reserve_huge(packs, pack_total);
+    reserve_huge(&mut tree.pack_prims, pack_total * PACK);
+
+    // Every task's part of the three arrays.
+    let results: Vec<(Aabb, ChildRef)> = {
+        let (top_part, mut node_rest) =
+            tree.nodes.spare_capacity_mut()[..node_total].split_at_mut(top_nodes);
+        let _ = top_part;
+        let mut pack_rest = &mut packs.spare_capacity_mut()[..pack_total];
+        let mut prim_rest = &mut tree.pack_prims.spare_capacity_mut()[..pack_total * PACK];
+        let (mut node_base, mut pack_base) = (top_nodes, 0);
+        let mut writers = Vec::with_capacity(plan.tasks.len());
+        for (&(nodes, pk), (task_plan, _)) in counts.iter().zip(&task_plans) {
+            let (nodes_part, rest) = std::mem::take(&mut node_rest).split_at_mut(nodes);
+            node_rest = rest;
+            let (packs_part, rest) = std::mem::take(&mut pack_rest).split_at_mut(pk);
+            pack_rest = rest;
+            let (prims_part, rest) = std::mem::take(&mut prim_rest).split_at_mut(pk * PACK);
+            prim_rest = rest;
+            writers.push(Writer {
+                keys,
+                mesh,
+                leaf,
+                plan: task_plan,
+                nodes: nodes_part,
+                packs: packs_part,
+                prims: prims_part,
+                node_base,
+                pack_base,
+                next_node: 0,
+                next_pack: 0,
+            });
+            node_base += nodes;
+            pack_base += pk;
+        }
+        writers
+            .into_par_iter()
+            .zip(plan.tasks.par_iter())
+            .with_max_len(1)
+            .map(|(mut w, &(lo, hi))| {
+                let r = w.subtree(lo, hi);
+                // The writer followed the plan that sized its parts: it wrote every entry.
+                assert!(
+                    w.next_node == w.nodes.len() && w.next_pack == w.packs.len(),
+                    "a subtree wrote as many nodes and packs as were counted"
+                );
+                r
+            })
+            .collect()
+    };
+
+    // The top nodes, children (later in the plan) before parents.
+    let mut top_bounds = vec![Aabb::EMPTY; top_nodes];
+    let top_part = &mut tree.nodes.spare_capacity_mut()[..top_nodes];
+    for i in (0..top_nodes).rev() {
+        let (kids, k) = plan.top[i];
+        let mut node = WideNode::<W>::EMPTY;
+        let mut bounds = Aabb::EMPTY;
+        for (j, kid) in kids[..k].iter().enumerate() {
+            let (b, c) = match *kid {
+                Planned::Top(t) => (top_bounds[t], ChildRef::node(t as u32)),
+                Planned::Task(t) => results[t],
+            };
+            node.set_child(j, &b, c);
+            bounds = bounds.union(b);
+        }
+        top_part[i].write(node);
+        top_bounds[i] = bounds;
+    }
+    tree.bounds = if top_nodes > 0 {
+        top_bounds[0]
+    } else {
+        results[0].0
+    };
+    // SAFETY: the top nodes were all written just above; each task's writer wrote every
+    // entry of its parts (checked by the assertion after each task), and the parts tile
+    // `0..node_total`, `0..pack_total` and `0..pack_total·PACK` (made by splitting off
+    // consecutive counts); each total is within the capacity `reserve_huge` made.
+    unsafe {
+        tree.nodes.set_len(node_total);
+        packs.set_len(pack_total);
+        tree.pack_prims.set_len(pack_total * PACK);
+    }
+    Ok(())
+}
+
+/// The binary tree of the same splits ([`crate::build_bvh2`] with [`crate::Builder::Morton`],
+/// and the layouts that trace a binary tree): every range of more than `leaf` keys split where
+/// its highest differing bit flips, leaves of at most `leaf` primitives (as the wide tree's,
+/// which groups these same splits `W` parts at a time). Over the primitives `ids` (or all of
+/// `boxes`, each valid), `centre_sums` bounding `min + max` of their boxes, into `out`.
+/// Serial: the wide build above is the fast path.
+pub(crate) fn build_bvh2(
+    boxes: &[Aabb],
+    ids: Option<&[u32]>,
+    centre_sums: &Aabb,
+    leaf: u32,
+    scratch: &mut MortonScratch,
+    out: &mut crate::bvh::Bvh2,
+) {
+    use crate::bvh::Bvh2Node;
+    let leaf = leaf.max(1);
+    out.nodes.clear();
+    out.prim_indices.clear();
+    let n = ids.map_or(boxes.len(), <[u32]>::len);
+    if n == 0 {
+        return;
+    }
+    let keys = &mut scratch.keys;
+    sort_keys::<u64>(boxes, ids, centre_sums, keys, &mut scratch.keys_tmp);
+    out.prim_indices.extend(keys.iter().map(|k| k.id()));
+
+    /// Makes node `at` over `lo..hi` and returns its box.
+    fn node(
+        keys: &[u64],
+        boxes: &[Aabb],
+        leaf: u32,
+        lo: u32,
+        hi: u32,
+        at: usize,
+        nodes: &mut Vec<Bvh2Node>,
+    ) -> Aabb {
+        if hi - lo <= leaf {
+            let b = keys[lo as usize..hi as usize]
+                .iter()
+                .fold(Aabb::EMPTY, |b, k| b.union(boxes[k.id() as usize]));
+            nodes[at] = Bvh2Node::leaf(b, lo, hi - lo);
+            return b;
+        }
+        let s = lo + split(&keys[lo as usize..hi as usize]) as u32;
+        let first = nodes.len();
+        nodes.extend([Bvh2Node::leaf(Aabb::EMPTY, 0, 1); 2]);
+        let b = node(keys, boxes, leaf, lo, s, first, nodes).union(node(
+            keys,
+            boxes,
+            leaf,
+            s,
+            hi,
+            first + 1,
+            nodes,
+        ));
+        nodes[at] = Bvh2Node::internal(b, first as u32);
+        b
+    }
+    out.nodes.push(Bvh2Node::leaf(Aabb::EMPTY, 0, 1));
+    node(keys, boxes, leaf, 0, n as u32, 0, &mut out.nodes);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::build::{BuildOptions, Builder};
+    use crate::bvh::Layout;
+    use crate::{TriangleBvh, procedural};
+
+    fn wide_tree(mesh: &TriangleMesh<'_>, threads: usize) -> (WideBvh<8>, Vec<TrianglePack<4>>) {
+        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+            .map(|i| mesh.hittable_bounds(i))
+            .collect();
+        let ids: Vec<u32> = (0..boxes.len() as u32)
+            .filter(|&i| boxes[i as usize].is_valid())
+            .collect();
+        let sums = crate::build::morton::centre_sum_bounds(&boxes, &ids);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut tree = WideBvh {
+                nodes: Vec::new(),
+                pack_width: PACK,
+                pack_prims: Vec::new(),
+                bounds: Aabb::EMPTY,
+            };
+            let mut packs = Vec::new();
+            let mut scratch = MortonScratch::default();
+            build::<8>(
+                mesh,
+                &boxes,
+                Some(&ids),
+                &sums,
+                8,
+                &mut scratch,
+                &mut tree,
+                &mut packs,
+            )
+            .unwrap();
+            tree.validate(Some(&boxes)).unwrap();
+            assert_eq!(tree.stats().primitives, ids.len());
+            assert_eq!(packs.len(), tree.pack_count());
+            for (k, pack) in packs.iter().enumerate() {
+                for lane in 0..pack.len() {
+                    let id = tree.pack_prims[k * PACK + lane];
+                    assert_eq!(pack.prim[lane], id);
+                    assert_eq!(pack.triangle(lane), mesh.triangle(id as usize));
+                }
+            }
+            (tree, packs)
+        })
+    }
+
+    /// Larger than a task, so the top is planned and the subtrees built in parallel.
+    #[test]
+    fn one_and_two_threads_give_the_same_tree_and_packs() {
+        let mesh = procedural::sphere(120, 200);
+        assert!(mesh.triangle_count() > 2 * TASK_PRIMS);
+        let (a, pa) = wide_tree(&mesh, 1);
+        let (b, pb) = wide_tree(&mesh, 2);
+        assert_eq!(a.nodes, b.nodes);
+        assert_eq!(a.pack_prims, b.pack_prims);
+        // Padding lanes hold NaN, so the packs are compared as printed.
+        assert_eq!(format!("{pa:?}"), format!("{pb:?}"));
+    }
+
+    #[test]
+    fn small_degenerate_and_stacked_inputs_make_valid_trees() {
+        let tri = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        for n in [1usize, 2, 3, 4, 5, 8, 9, 17, 100, 3000] {
+            // `n` identical triangles: every key's code is the same, the ids split them.
+            let stacked = TriangleMesh::new(
+                tri.repeat(n),
+                (0..n as u32)
+                    .map(|t| [3 * t, 3 * t + 1, 3 * t + 2])
+                    .collect(),
+            )
+            .unwrap();
+            let (tree, _) = wide_tree(&stacked, 2);
+            // Leaves hold at most 8 triangles, so `n` of them need that many packs at least.
+            assert!(tree.pack_count() >= n.div_ceil(PACK), "n = {n}");
+        }
+    }
+
+    /// The wide tree and the binary one have the same leaves, and their binary forms agree.
+    #[test]
+    fn the_binary_tree_has_the_wide_trees_leaves() {
+        let mesh = procedural::sphere(40, 60);
+        let (wide, _) = wide_tree(&mesh, 1);
+        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+            .map(|i| mesh.hittable_bounds(i))
+            .collect();
+        let options = BuildOptions {
+            max_leaf_size: 8,
+            ..BuildOptions::with_builder(Builder::Morton)
+        };
+        let binary = crate::build::build_bvh2(&boxes, &options);
+        binary.validate(Some(&boxes)).unwrap();
+        let expanded = wide.to_bvh2();
+        expanded.validate(Some(&boxes)).unwrap();
+        assert_eq!(binary.prim_indices, expanded.prim_indices);
+        let leaves = |t: &crate::bvh::Bvh2| {
+            let mut l: Vec<(u32, u32)> = t
+                .nodes
+                .iter()
+                .filter(|n| n.is_leaf())
+                .map(|n| (n.first, n.count))
+                .collect();
+            l.sort_unstable();
+            l
+        };
+        assert_eq!(leaves(&binary), leaves(&expanded));
+        // Through `TriangleBvh`, the wide layouts are built straight and report the same
+        // binary form.
+        let bvh = TriangleBvh::build(
+            &mesh,
+            &BuildOptions {
+                layout: Layout::Bvh8,
+                ..options
+            },
+        );
+        assert_eq!(bvh.bvh().prim_indices, expanded.prim_indices);
+        assert_eq!(bvh.stats().leaves, leaves(&binary).len());
+    }
+}

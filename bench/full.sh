@@ -43,7 +43,7 @@ for part in "${PARTS[@]}"; do
     traversal)
         bench --count "$COUNT" \
             --mesh builtin:sphere --mesh "$MESHES/dragon.ply" --mesh "$MESHES/sponza_dabrovic.ply" \
-            --peers envoy-binned,envoy-binned-p16,envoy-binned-bvh8q,envoy-binned-bvh2,envoy-binned-bvh2-stackless,envoy-sbvh,envoy-sbvh-p16,envoy-trbvh,envoy-ploc,envoy-lbvh,embree-low,embree-medium,embree-high,embree-medium-p16,embree-high-p16,embree-medium-p8,obvhs-cwbvh-medium,bvh-sah,parry-binned
+            --peers envoy-binned,envoy-binned-p16,envoy-binned-bvh8q,envoy-binned-bvh2,envoy-binned-bvh2-stackless,envoy-sbvh,envoy-sbvh-p16,envoy-trbvh,envoy-ploc,envoy-lbvh,envoy-morton,embree-low,embree-medium,embree-high,embree-medium-p16,embree-high-p16,embree-medium-p8,obvhs-cwbvh-medium,bvh-sah,parry-binned
         ;;
     clusters)
         bench --count "$COUNT" --rays primary,incoherent,center --suffix clusters \
@@ -54,7 +54,7 @@ for part in "${PARTS[@]}"; do
         bench --rays none --suffix build \
             --mesh "$MESHES/dragon.ply" --mesh "$MESHES/bunny.ply" --mesh builtin:sphere \
             --mesh "$MESHES/dragon_loop1_3.5M.ply.zst" \
-            --peers envoy-sah-bvh2,envoy-binned-bvh2,envoy-lbvh-bvh2,envoy-ploc-bvh2,envoy-trbvh-bvh2,envoy-sbvh-bvh2,envoy-binned,envoy-lbvh,embree-low,embree-medium,embree-high
+            --peers envoy-sah-bvh2,envoy-binned-bvh2,envoy-lbvh-bvh2,envoy-ploc-bvh2,envoy-trbvh-bvh2,envoy-sbvh-bvh2,envoy-binned,envoy-lbvh,envoy-morton,embree-low,embree-medium,embree-high
         ;;
     *)
         echo "full.sh: unknown part '$part' (traversal, clusters, build)" >&2

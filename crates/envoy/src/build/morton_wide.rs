@@ -1,27 +1,48 @@
 //! The Morton builder (`--builder morton`): Morton-code splits straight into wide nodes and
 //! triangle packs, with no binary tree in between, for scenes rebuilt every frame.
 //!
-//! This is the construction of Embree's low-quality builder (`RTC_BUILD_QUALITY_LOW`; see
-//! Wald et al., "Embree: A Kernel Framework for Efficient CPU Ray Tracing", SIGGRAPH 2014,
-//! §5.2) and of Lauterbach et al.'s LBVH ("Fast BVH Construction on GPUs", EG 2009): sort the
+//! This is the construction of Embree's low-quality builder (`RTC_BUILD_QUALITY_LOW`; Wald et
+//! al., "Embree: A Kernel Framework for Efficient CPU Ray Tracing", SIGGRAPH 2014) and of
+//! Lauterbach et al.'s LBVH ("Fast BVH Construction on GPUs", Eurographics 2009): sort the
 //! primitives along the Z-curve (the LBVH's keys and radix sort, [`super::lbvh`]), then build
 //! top-down over the sorted keys, splitting a range where its keys' highest differing bit
-//! flips — the spatial median of the range's Morton cell, found by one binary search. A wide
-//! node is made by splitting its range, then repeatedly its largest part, until it has `W`
-//! parts or no part holds more than a leaf's worth; each part is a leaf (its triangles copied
-//! into packs of 4 on the spot) or the next node. Boxes are made on the way back up, the
-//! leaves' from the triangles' own corners as they are copied, so the per-triangle boxes are
-//! never read after the keys are made.
+//! flips (the middle of the range's Morton cell), found by one binary search.
+//!
+//! A wide node is made by splitting its range, then repeatedly its largest part, until it has
+//! `W` parts or no part holds more than a leaf (`max_leaf_size`, 8 by default). Slots still
+//! free then take the leaves of more than one pack, split the same way, so that a ray tests
+//! only the packs whose boxes it enters. Each part is a leaf, its triangles copied into packs
+//! of 4 on the spot, or the next node. Boxes are made on the way back up; the leaves' come
+//! from the corners being copied, so the per-triangle boxes are never read after the keys.
 //!
 //! Against [`super::lbvh`] (Karras's radix tree, its SAH leaf collapse, and the SAH-optimal
-//! wide collapse of [`crate::bvh::collapse()`]), the tree has no surface-area choices at all:
-//! it builds in one pass over the keys and traces slower (see the crate's benchmark notes).
+//! wide collapse of [`crate::bvh::collapse()`]), the tree has no surface-area choices: it is
+//! built in one pass over the keys, and traces slower.
 //!
-//! Parallelism is over subtrees: the top of the tree is planned serially down to ranges of
-//! at most [`TASK_PRIMS`] primitives, whose node and pack counts are then counted in
-//! parallel (a walk over the same splits, without boxes or copies), so that each subtree is
-//! written in parallel straight into its own part of the output. The plan does not depend on
-//! the thread count, so every thread count gives the same tree, laid out the same.
+//! Parallelism is over subtrees. The top of the tree is planned serially, down to parts of at
+//! most [`TASK_PRIMS`] primitives. Each such subtree is planned in parallel: the parts of
+//! every node, in the order the nodes will be written, which also counts its nodes and packs.
+//! The counts place each subtree in the output arrays, and every subtree is then written in
+//! parallel straight into its own place. The plan does not depend on the thread count, so
+//! every thread count gives the same tree, laid out the same (tested).
+//!
+//! ## Measured (2-core Zen 5 EPYC, BVH8; the host was loaded, so figures are within one run)
+//!
+//! `envoy-bench --rays none --threads 1,2 --reps 7 --peers envoy-lbvh,envoy-morton,embree-low`,
+//! fresh builds (before the free slots were filled, which costs about 3% and 4% more memory):
+//! 1M sphere, one thread 73.3 ms (13.7 Mprims/s; the LBVH 126.7, Embree LOW 99.4), two threads
+//! 33.6 ms (29.8; 62.8, 43.4); dragon (871K) 59.8 ms (96.4, 79.6) and 30.9 ms (59.5, 38.2).
+//! Warm rebuilds on a calmer moment (`TriangleBvh::rebuild`, one thread): 42.8–43.5 ms against
+//! the LBVH's 60.9–62.1; two threads 23.5 against 36.8.
+//!
+//! Trace, against Embree LOW on the same rays (10^5·3 per set, one thread; primary / incoherent
+//! / centre / shadow / bounce): sphere 1.00 / 1.76 / 1.73 / 1.09 / 0.98×, dragon 0.95 / 1.61 /
+//! 0.79 / 1.09 / 1.19×, sponza 0.89 / 0.80 / 0.90 / 0.91 / 0.88×. Filling the free slots cut
+//! the triangles tested per ray (sphere primary 2.9 → 2.2, incoherent 7.3 → 5.4) with the same
+//! nodes visited, and raised the sphere's and dragon's rates by 5–20% in that comparison.
+//! Splitting the part of the largest Morton cell first instead of the largest count gave lower
+//! SAH costs but no clear trace difference, and was dropped; leaves of at most 4 made twice the
+//! nodes and built slower than Embree LOW.
 
 use super::lbvh::{LbvhKey, sort_keys};
 use crate::TriangleMesh;
@@ -68,15 +89,21 @@ fn parts<const W: usize>(keys: &[u64], lo: u32, hi: u32, leaf: u32) -> ([(u32, u
     let mut r = [(0u32, 0u32); W];
     r[0] = (lo, hi);
     let mut k = 1;
+    // First every part more than a leaf, largest first; then, in the slots still free, the
+    // leaves of more than one pack, so that a ray tests only the packs whose boxes it enters.
+    let mut limit = leaf;
     while k < W {
-        // The largest part that is more than a leaf.
-        let (mut best, mut best_n) = (usize::MAX, leaf);
+        let (mut best, mut best_n) = (usize::MAX, limit);
         for (j, &(a, b)) in r[..k].iter().enumerate() {
             if b - a > best_n {
                 (best, best_n) = (j, b - a);
             }
         }
         if best == usize::MAX {
+            if limit > PACK as u32 {
+                limit = PACK as u32;
+                continue;
+            }
             break;
         }
         let (a, b) = r[best];
@@ -148,11 +175,12 @@ impl<const W: usize> Writer<'_, W> {
         if hi - lo <= self.leaf {
             self.leaf(lo, hi)
         } else {
-            self.node(lo, hi)
+            self.node(hi)
         }
     }
 
-    fn node(&mut self, _lo: u32, hi: u32) -> (Aabb, ChildRef) {
+    /// Writes the next node of the plan (over a range ending at `hi`) and its subtree.
+    fn node(&mut self, hi: u32) -> (Aabb, ChildRef) {
         let me = self.next_node;
         self.next_node += 1;
         let (starts, k) = self.plan[me];
@@ -172,6 +200,7 @@ impl<const W: usize> Writer<'_, W> {
         (bounds, ChildRef::node((self.node_base + me) as u32))
     }
 
+    /// Copies the triangles of `lo..hi` into the next packs.
     fn leaf(&mut self, lo: u32, hi: u32) -> (Aabb, ChildRef) {
         let first = self.next_pack;
         let packs = leaf_packs(hi - lo);
@@ -415,10 +444,10 @@ pub(crate) fn build<const W: usize>(
 
 /// The binary tree of the same splits ([`crate::build_bvh2`] with [`crate::Builder::Morton`],
 /// and the layouts that trace a binary tree): every range of more than `leaf` keys split where
-/// its highest differing bit flips, leaves of at most `leaf` primitives (as the wide tree's,
-/// which groups these same splits `W` parts at a time). Over the primitives `ids` (or all of
-/// `boxes`, each valid), `centre_sums` bounding `min + max` of their boxes, into `out`.
-/// Serial: the wide build above is the fast path.
+/// its highest differing bit flips, leaves of at most `leaf` primitives. The wide tree groups
+/// these same splits `W` parts at a time (and splits some leaves further, in free slots).
+/// Over the primitives `ids` (or all of `boxes`, each valid), `centre_sums` bounding
+/// `min + max` of their boxes, into `out`. Serial: the wide build above is the fast path.
 pub(crate) fn build_bvh2(
     boxes: &[Aabb],
     ids: Option<&[u32]>,
@@ -559,9 +588,10 @@ mod tests {
         }
     }
 
-    /// The wide tree and the binary one have the same leaves, and their binary forms agree.
+    /// The wide tree's leaves split the binary tree's (only ever further, in free slots), in
+    /// the same key order, and its binary form is what `TriangleBvh` reports.
     #[test]
-    fn the_binary_tree_has_the_wide_trees_leaves() {
+    fn the_wide_trees_leaves_refine_the_binary_trees() {
         let mesh = procedural::sphere(40, 60);
         let (wide, _) = wide_tree(&mesh, 1);
         let boxes: Vec<Aabb> = (0..mesh.triangle_count())
@@ -576,17 +606,21 @@ mod tests {
         let expanded = wide.to_bvh2();
         expanded.validate(Some(&boxes)).unwrap();
         assert_eq!(binary.prim_indices, expanded.prim_indices);
-        let leaves = |t: &crate::bvh::Bvh2| {
-            let mut l: Vec<(u32, u32)> = t
+        // Where leaves start, in the common primitive order.
+        let starts = |t: &crate::bvh::Bvh2| {
+            let mut l: Vec<u32> = t
                 .nodes
                 .iter()
                 .filter(|n| n.is_leaf())
-                .map(|n| (n.first, n.count))
+                .map(|n| n.first)
                 .collect();
             l.sort_unstable();
             l
         };
-        assert_eq!(leaves(&binary), leaves(&expanded));
+        let (b, w) = (starts(&binary), starts(&expanded));
+        assert!(w.len() > b.len(), "free slots split some leaves");
+        assert!(b.iter().all(|s| w.binary_search(s).is_ok()));
+        assert!(expanded.nodes.iter().all(|n| !n.is_leaf() || n.count <= 8));
         // Through `TriangleBvh`, the wide layouts are built straight and report the same
         // binary form.
         let bvh = TriangleBvh::build(
@@ -597,6 +631,6 @@ mod tests {
             },
         );
         assert_eq!(bvh.bvh().prim_indices, expanded.prim_indices);
-        assert_eq!(bvh.stats().leaves, leaves(&binary).len());
+        assert_eq!(bvh.stats().leaves, w.len());
     }
 }

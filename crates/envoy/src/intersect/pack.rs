@@ -92,18 +92,11 @@ impl<const N: usize> TrianglePack<N> {
         pack
     }
 
-    /// The pack of the triangles `ids`, each fetched by `triangle`; the first `u32::MAX` id
-    /// ends the list (the lanes from there on are padding). [`TrianglePack::new`] without the
-    /// staging copy of the triangles: the wide layouts write every pack of a build through it.
-    #[inline(always)]
-    pub(crate) fn gather(ids: &[u32; N], triangle: impl FnMut(u32) -> [Vec3; 3]) -> Self {
-        let mut pack = Self::padding();
-        pack.fill(ids, triangle);
-        pack
-    }
-
-    /// [`TrianglePack::gather`] straight into `slot`: a pack built in a local and then stored
-    /// is copied once more, 192 bytes for `N = 4` (a `memmove` call per pack).
+    /// Writes into `slot` the pack of the triangles `ids`, each fetched by `triangle`; the
+    /// first `u32::MAX` id ends the list (the lanes from there on are padding).
+    /// [`TrianglePack::new`] without the staging copy of the triangles, straight into place:
+    /// the wide layouts write every pack of a build through it (a pack built in a local and
+    /// then stored would be copied once more, 192 bytes for `N = 4`).
     #[inline(always)]
     pub(crate) fn gather_into<'a>(
         slot: &'a mut std::mem::MaybeUninit<Self>,
@@ -1004,7 +997,10 @@ mod tests {
             // Debug output, since the NaN padding never compares equal.
             let made = format!("{:?}", TrianglePack::<4>::new(&tris, &ids[..n]));
             assert_eq!(
-                format!("{:?}", TrianglePack::<4>::gather(&ids, tri)),
+                format!(
+                    "{:?}",
+                    TrianglePack::<4>::gather_into(&mut std::mem::MaybeUninit::uninit(), &ids, tri)
+                ),
                 made,
                 "{ids:?}"
             );

@@ -135,7 +135,7 @@ pub(crate) fn write_packs<const P: usize>(
             for (j, (slot, ids)) in out.iter_mut().zip(task_ids.chunks_exact(P)).enumerate() {
                 prefetch_triangles(mesh, task_ids, j, P);
                 let ids: &[u32; P] = ids.try_into().expect("chunks of P ids");
-                slot.write(TrianglePack::gather(ids, |i| mesh.triangle(i as usize)));
+                TrianglePack::gather_into(slot, ids, |i| mesh.triangle(i as usize));
             }
         });
     // SAFETY: `slots` holds exactly `count · P` ids, so the zip above gave every one of the

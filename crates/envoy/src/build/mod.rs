@@ -150,8 +150,9 @@ pub struct BuildOptions {
     pub lbvh_tree: LbvhTree,
     /// Spatial-split settings for the SBVH builder.
     pub sbvh: SbvhOptions,
-    /// The node layout a [`crate::TriangleBvh`] traces (the builders themselves always make a
-    /// [`Bvh2`]; a wide layout is collapsed from it).
+    /// The node layout a [`crate::TriangleBvh`] traces (the builders make a [`Bvh2`] and a wide
+    /// layout is collapsed from it, except [`Builder::Morton`], which makes the wide layouts
+    /// straight from its keys).
     pub layout: Layout,
     /// An optimizer run on the builder's tree before it is returned (none by default):
     /// reinsertion ([`crate::optimize::reinsertion`]) works after any builder.

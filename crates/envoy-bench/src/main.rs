@@ -600,9 +600,12 @@ fn bench_mesh(
                     }
                 }
                 if last {
+                    // Held bytes first: the SAH cost of a wide tree built with no binary
+                    // tree (the Morton builder) makes its binary form, which the build did
+                    // not hold.
+                    row.held_bytes = built.held_bytes();
                     row.sah_cost = built.sah_cost();
                     row.memory_bytes = built.memory_bytes();
-                    row.held_bytes = built.held_bytes();
                     if !a.no_counters && !counters.contains_key(&peer) {
                         let c: Option<Vec<_>> = work
                             .sets

@@ -1,4 +1,6 @@
-//! BVH builders. Each lives in its own module and turns primitive boxes into a [`Bvh2`].
+//! BVH builders. Each lives in its own module and turns primitive boxes into a [`Bvh2`]; the
+//! Morton builder also makes [`crate::TriangleBvh`]'s wide layouts straight, with no binary
+//! tree (see [`Builder::Morton`]).
 //!
 //! Builders see boxes, so the same code builds trees over triangles, clusters of triangles or
 //! instances of other BVHs. Primitives whose box is empty or not finite (e.g. a triangle with a
@@ -15,9 +17,11 @@
 //! | `ploc` | [`ploc`] | Meister & Bittner 2018 parallel locally-ordered clustering (radius 16), SAH leaf collapse |
 //! | `trbvh` | [`trbvh`] | Karras & Aila 2013 treelet restructuring (7 leaves, 2 passes) of the LBVH |
 //! | `sbvh` | [`sbvh`] | Stich et al. 2009 spatial splits: binned object + spatial splits, reference unsplitting, duplicate budget, parallel |
+//! | `morton` | `morton_wide` | Morton-code splits straight into wide nodes and packs (Embree LOW's construction), parallel; no SAH |
 //!
-//! Any builder's tree can then be improved by reinsertion ([`crate::optimize`]), through
-//! [`BuildOptions::optimize`].
+//! Any builder's binary tree can then be improved by reinsertion ([`crate::optimize`]),
+//! through [`BuildOptions::optimize`] (with it, the Morton builder makes its binary tree and the
+//! wide layouts are collapsed from it, as for the others).
 
 pub mod binned;
 pub mod lbvh;
@@ -62,8 +66,11 @@ pub enum Builder {
     /// Spatial-split BVH after Stich et al. 2009 ([`sbvh`]): triangles that cross a split
     /// plane are clipped and referenced from both sides.
     Sbvh,
-    /// Morton-code splits straight into wide nodes, with no SAH and no binary tree
-    /// (`morton_wide`): the fastest build, for scenes rebuilt every frame.
+    /// Morton-code splits with no SAH (`morton_wide`). A [`crate::TriangleBvh`] in a wide
+    /// layout gets its nodes and packs straight from the sorted keys, with no binary tree: the
+    /// fastest build, for scenes rebuilt every frame. Through [`build_bvh2`] (and for the binary
+    /// layouts, the tree over clusters, or with [`BuildOptions::optimize`]) it makes the binary
+    /// tree of the same splits, serially.
     Morton,
 }
 
@@ -155,7 +162,8 @@ pub struct BuildOptions {
     /// straight from its keys).
     pub layout: Layout,
     /// An optimizer run on the builder's tree before it is returned (none by default):
-    /// reinsertion ([`crate::optimize::reinsertion`]) works after any builder.
+    /// reinsertion ([`crate::optimize::reinsertion`]) works after any builder (the Morton
+    /// builder then makes a binary tree first, see [`Builder::Morton`]).
     pub optimize: Option<Reinsertion>,
     /// How a [`crate::TriangleBvh`] groups triangles into clusters before building; with
     /// anything but [`Partition::None`] the tree is built over clusters ([`crate::cluster`]).
@@ -599,6 +607,11 @@ fn build_tree(
         }
         Builder::Morton => {
             let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+            if ids.map_or(boxes.len(), <[u32]>::len) > lbvh::MAX_PRIMS {
+                // Beyond 32-bit key ranges: the binned builder, as for the LBVH.
+                build_binned_fallback(boxes, &options, scratch, out);
+                return out.prim_indices.len();
+            }
             let leaf = options.max_leaf_size;
             morton_wide::build_bvh2(boxes, ids, &sums, leaf, &mut scratch.morton, out);
             return out.prim_indices.len();

@@ -457,7 +457,8 @@ pub(crate) fn build_bvh2(
     out: &mut crate::bvh::Bvh2,
 ) {
     use crate::bvh::Bvh2Node;
-    let leaf = leaf.max(1);
+    // The wide build's clamp, so that its leaves refine these.
+    let leaf = leaf.clamp(1, ChildRef::MAX_LEAF_PACKS * PACK as u32);
     out.nodes.clear();
     out.prim_indices.clear();
     let n = ids.map_or(boxes.len(), <[u32]>::len);
@@ -555,6 +556,27 @@ mod tests {
             }
             (tree, packs)
         })
+    }
+
+    /// With an optimiser, the tree is the binary one, reinserted, then collapsed.
+    #[test]
+    fn an_optimiser_works_on_the_binary_tree() {
+        let mesh = procedural::sphere(30, 40);
+        let boxes: Vec<Aabb> = (0..mesh.triangle_count())
+            .map(|i| mesh.hittable_bounds(i))
+            .collect();
+        let plain = BuildOptions::with_builder(Builder::Morton);
+        let binary = crate::build::build_bvh2(&boxes, &plain);
+        let optimised = TriangleBvh::build(
+            &mesh,
+            &BuildOptions {
+                optimize: Some(crate::optimize::Reinsertion::default()),
+                ..plain
+            },
+        );
+        assert_eq!(optimised.layout(), Layout::Bvh8);
+        let (a, b) = (optimised.stats().sah_cost, binary.stats().sah_cost);
+        assert!(a < b, "reinserted {a} vs {b}");
     }
 
     /// Larger than a task, so the top is planned and the subtrees built in parallel.

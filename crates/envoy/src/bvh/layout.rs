@@ -3,8 +3,9 @@
 use std::fmt;
 use std::str::FromStr;
 
-/// The node layout traversal reads. Every builder makes a [`super::Bvh2`]; the wide layouts are
-/// collapsed from it by SAH ([`super::collapse()`]) and keep their leaves as SIMD triangle packs.
+/// The node layout traversal reads. The builders make a [`super::Bvh2`]; the wide layouts are
+/// collapsed from it by SAH ([`super::collapse()`]), or made straight by the Morton builder
+/// ([`crate::Builder::Morton`]), and keep their leaves as SIMD triangle packs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 pub enum Layout {
     /// The binary tree itself, leaves of single triangles tested one by one.

@@ -1,4 +1,5 @@
-//! The flat BVH2 layout that every builder produces and every traversal kernel reads.
+//! The flat BVH2 layout that the builders produce (the wide layouts are collapsed from it, or
+//! made straight by the Morton builder), and the wide ones.
 //!
 //! Nodes live in one array, root first. An internal node names its first child; the second
 //! child is always the next slot, so both children's boxes sit in one 64-byte line and are

@@ -9,7 +9,8 @@
 //! Leaves are not nodes: a child slot refers either to another node or to a run of triangle
 //! packs ([`ChildRef`]). Pack `k` holds the primitives `pack_prims[k·P .. k·P + P]`
 //! (`u32::MAX` marks padding), where `P` is the pack width chosen at collapse time. The tree is
-//! made from any [`super::Bvh2`] by [`super::collapse`].
+//! made from any [`super::Bvh2`] by [`super::collapse`], or straight from sorted Morton keys by
+//! [`crate::Builder::Morton`].
 
 use super::{Bvh2, Bvh2Node};
 use envoy_math::{Aabb, Float};
@@ -128,12 +129,15 @@ impl<const W: usize> WideNode<W> {
     }
 }
 
-/// A node's used slots, in order: each child's box and reference.
-fn used_slots<const W: usize>(node: &WideNode<W>) -> Vec<(Aabb, ChildRef)> {
-    (0..W)
-        .filter(|&i| node.children[i] != ChildRef::EMPTY)
-        .map(|i| (node.child_bounds(i), node.children[i]))
-        .collect()
+/// A node's used slots, in order: each child's box and reference (the first `n` of `W`).
+fn used_slots<const W: usize>(node: &WideNode<W>) -> ([(Aabb, ChildRef); W], usize) {
+    let mut out = [(Aabb::EMPTY, ChildRef::EMPTY); W];
+    let mut n = 0;
+    for i in (0..W).filter(|&i| node.children[i] != ChildRef::EMPTY) {
+        out[n] = (node.child_bounds(i), node.children[i]);
+        n += 1;
+    }
+    (out, n)
 }
 
 /// One of a wide node's six rows of planes: a `side` (0 = min corners, 1 = max corners) and an
@@ -256,13 +260,14 @@ impl<const W: usize> WideBvh<W> {
     /// The binary tree with the same leaves: each node's used slots made a balanced binary
     /// subtree in slot order, each leaf one binary leaf over its packs' primitives (in pack
     /// order). For the statistics of a wide tree built with no binary tree behind it
-    /// ([`crate::Builder::Morton`]).
+    /// ([`crate::Builder::Morton`]); the internal nodes it adds inside each wide node are its
+    /// own choice, so its SAH cost and depth are those of this form, not of a builder's tree.
     pub fn to_bvh2(&self) -> Bvh2 {
         let mut out = Bvh2::empty();
         if let Some(root) = self.nodes.first() {
             out.nodes.push(Bvh2Node::leaf(Aabb::EMPTY, 0, 1)); // the root, set below
-            let slots = used_slots(root);
-            self.expand(&slots, 0, &mut out);
+            let (slots, n) = used_slots(root);
+            self.expand(&slots[..n], 0, &mut out);
         }
         out
     }
@@ -282,8 +287,8 @@ impl<const W: usize> WideBvh<W> {
                 let n = out.prim_indices.len() - start;
                 out.nodes[at] = Bvh2Node::leaf(bounds, start as u32, n as u32);
             } else {
-                let inner = used_slots(&self.nodes[child.index()]);
-                self.expand(&inner, at, out);
+                let (inner, n) = used_slots(&self.nodes[child.index()]);
+                self.expand(&inner[..n], at, out);
             }
             return;
         }

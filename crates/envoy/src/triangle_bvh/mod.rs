@@ -127,7 +127,9 @@ impl TriangleBvh {
             }
             boxes = std::mem::take(&mut self.scratch.boxes);
         }
+        // With an optimiser the Morton builder makes its binary tree, collapsed as the others.
         if self.options.builder == Builder::Morton
+            && self.options.optimize.is_none()
             && self.rebuild_morton_wide(mesh, &boxes, all_valid)
         {
             self.scratch.boxes = boxes;
@@ -323,7 +325,9 @@ impl TriangleBvh {
 
     /// Bytes of every array this value keeps, where [`BvhStats::memory_bytes`] (from
     /// [`TriangleBvh::stats`]) counts only what queries read. This adds the binary tree that a
-    /// wide layout was collapsed from, the wide leaves' primitive ids, and the working buffers
+    /// wide layout was collapsed from (for one the Morton builder made straight, its binary form
+    /// once [`TriangleBvh::bvh`] or [`TriangleBvh::stats`] made it), the wide leaves' primitive
+    /// ids, and the working buffers
     /// kept for [`TriangleBvh::rebuild`] (see [`TriangleBvh::release_build_memory`]): the
     /// builder's, by capacity, and those a collapse on several threads emits its parts into, by
     /// what they hold. Arrays are counted by length, so room reserved but never written (only
@@ -767,7 +771,7 @@ mod tests {
             Storage::Bvh4(w) => (vec![], w.tree.nodes.clone(), w.tree.pack_prims.clone()),
             _ => panic!("not a wide layout"),
         };
-        for builder in [Builder::Lbvh, Builder::Binned] {
+        for builder in [Builder::Lbvh, Builder::Binned, Builder::Morton] {
             for layout in [Layout::Bvh8, Layout::Bvh4] {
                 let opts = BuildOptions {
                     layout,

@@ -68,6 +68,20 @@ enum Storage {
     Clustered(Box<ClusteredTriangles>),
 }
 
+impl Storage {
+    /// This storage, leaving an empty binary one in its place (a rebuild may reuse the memory
+    /// of what it takes).
+    fn take(&mut self) -> Storage {
+        std::mem::replace(
+            self,
+            Storage::Bvh2 {
+                tris: Vec::new(),
+                stackless: None,
+            },
+        )
+    }
+}
+
 impl Clone for TriangleBvh {
     /// Clones the tree and triangles; the clone starts with empty working buffers.
     fn clone(&self) -> Self {
@@ -157,13 +171,7 @@ impl TriangleBvh {
         self.scratch.boxes = boxes;
         let solved = self.scratch.solved_collapse();
         // A wide tree of the same layout is rebuilt in its own memory.
-        let previous = std::mem::replace(
-            &mut self.storage,
-            Storage::Bvh2 {
-                tris: Vec::new(),
-                stackless: None,
-            },
-        );
+        let previous = self.storage.take();
         let wide = match (self.options.layout, previous) {
             (Layout::Bvh2 | Layout::Bvh2Stackless, previous) => {
                 self.storage = previous;
@@ -193,13 +201,7 @@ impl TriangleBvh {
             // 32-bit child references (and, with the stack kernel, for a tree too deep for the
             // stackless kernel's 128-bit keys, which the builders never make).
             None => {
-                let mut tris = match std::mem::replace(
-                    &mut self.storage,
-                    Storage::Bvh2 {
-                        tris: Vec::new(),
-                        stackless: None,
-                    },
-                ) {
+                let mut tris = match self.storage.take() {
                     Storage::Bvh2 { tris, .. } => tris,
                     _ => Vec::new(),
                 };
@@ -249,13 +251,7 @@ impl TriangleBvh {
             this.triangles = n;
             Some(w)
         }
-        let previous = std::mem::replace(
-            &mut self.storage,
-            Storage::Bvh2 {
-                tris: Vec::new(),
-                stackless: None,
-            },
-        );
+        let previous = self.storage.take();
         let storage = match (self.options.layout, previous) {
             (Layout::Bvh2 | Layout::Bvh2Stackless, previous) => {
                 self.storage = previous;

@@ -116,6 +116,27 @@ fn parts<const W: usize>(keys: &[u64], lo: u32, hi: u32, leaf: u32) -> ([(u32, u
     (r, k)
 }
 
+/// The leaf size both builds use: `leaf` brought into `1..=` the most triangles one wide leaf
+/// holds, so that the wide tree's leaves refine the binary tree's.
+fn leaf_limit(leaf: u32) -> u32 {
+    leaf.clamp(1, ChildRef::MAX_LEAF_PACKS * PACK as u32)
+}
+
+/// Writes into `slot` the node over `kids` (a box and a reference per used slot) and returns
+/// its box. Filled in place: a node built in a local is copied once more (256 bytes).
+fn write_node<const W: usize>(
+    slot: &mut MaybeUninit<WideNode<W>>,
+    kids: &[(Aabb, ChildRef)],
+) -> Aabb {
+    let node = slot.write(WideNode::EMPTY);
+    let mut bounds = Aabb::EMPTY;
+    for (j, (b, c)) in kids.iter().enumerate() {
+        node.set_child(j, b, *c);
+        bounds = bounds.union(*b);
+    }
+    bounds
+}
+
 /// Packs of a leaf of `n` triangles.
 #[inline(always)]
 fn leaf_packs(n: u32) -> usize {
@@ -186,17 +207,11 @@ impl<const W: usize> Writer<'_, W> {
         let (starts, k) = self.plan[me];
         let k = k as usize;
         let mut kids = [(Aabb::EMPTY, ChildRef::EMPTY); W];
-        let mut bounds = Aabb::EMPTY;
         for (j, kid) in kids[..k].iter_mut().enumerate() {
             let end = if j + 1 < k { starts[j + 1] } else { hi };
             *kid = self.subtree(starts[j], end);
-            bounds = bounds.union(kid.0);
         }
-        // Filled in place: a node built in a local is copied once more (256 bytes).
-        let node = self.nodes[me].write(WideNode::EMPTY);
-        for (j, (b, c)) in kids[..k].iter().enumerate() {
-            node.set_child(j, b, *c);
-        }
+        let bounds = write_node(&mut self.nodes[me], &kids[..k]);
         (bounds, ChildRef::node((self.node_base + me) as u32))
     }
 
@@ -308,7 +323,7 @@ pub(crate) fn build<const W: usize>(
     tree: &mut WideBvh<W>,
     packs: &mut Vec<TrianglePack<PACK>>,
 ) -> Result<(), CollapseError> {
-    let leaf = leaf.clamp(1, ChildRef::MAX_LEAF_PACKS * PACK as u32);
+    let leaf = leaf_limit(leaf);
     tree.pack_width = PACK;
     tree.nodes.clear();
     tree.pack_prims.clear();
@@ -348,10 +363,9 @@ pub(crate) fn build<const W: usize>(
             (parts, packs)
         })
         .collect();
-    let counts: Vec<(usize, usize)> = task_plans.iter().map(|(p, k)| (p.len(), *k)).collect();
     let top_nodes = plan.top.len();
-    let node_total = top_nodes + counts.iter().map(|c| c.0).sum::<usize>();
-    let pack_total: usize = counts.iter().map(|c| c.1).sum();
+    let node_total = top_nodes + task_plans.iter().map(|t| t.0.len()).sum::<usize>();
+    let pack_total: usize = task_plans.iter().map(|t| t.1).sum();
     if node_total > ChildRef::MAX_NODES as usize || pack_total > ChildRef::MAX_PACKS as usize {
         return Err(CollapseError::TooLarge(pack_total));
     }
@@ -361,14 +375,14 @@ pub(crate) fn build<const W: usize>(
 
     // Every task's part of the three arrays.
     let results: Vec<(Aabb, ChildRef)> = {
-        let (top_part, mut node_rest) =
-            tree.nodes.spare_capacity_mut()[..node_total].split_at_mut(top_nodes);
-        let _ = top_part;
+        // The top nodes come first; they are written after the tasks.
+        let mut node_rest = &mut tree.nodes.spare_capacity_mut()[top_nodes..node_total];
         let mut pack_rest = &mut packs.spare_capacity_mut()[..pack_total];
         let mut prim_rest = &mut tree.pack_prims.spare_capacity_mut()[..pack_total * PACK];
         let (mut node_base, mut pack_base) = (top_nodes, 0);
         let mut writers = Vec::with_capacity(plan.tasks.len());
-        for (&(nodes, pk), (task_plan, _)) in counts.iter().zip(&task_plans) {
+        for (task_plan, task_packs) in &task_plans {
+            let (nodes, pk) = (task_plan.len(), *task_packs);
             let (nodes_part, rest) = std::mem::take(&mut node_rest).split_at_mut(nodes);
             node_rest = rest;
             let (packs_part, rest) = std::mem::take(&mut pack_rest).split_at_mut(pk);
@@ -411,19 +425,15 @@ pub(crate) fn build<const W: usize>(
     let mut top_bounds = vec![Aabb::EMPTY; top_nodes];
     let top_part = &mut tree.nodes.spare_capacity_mut()[..top_nodes];
     for i in (0..top_nodes).rev() {
-        let (kids, k) = plan.top[i];
-        let mut node = WideNode::<W>::EMPTY;
-        let mut bounds = Aabb::EMPTY;
-        for (j, kid) in kids[..k].iter().enumerate() {
-            let (b, c) = match *kid {
+        let (planned, k) = plan.top[i];
+        let mut kids = [(Aabb::EMPTY, ChildRef::EMPTY); W];
+        for (kid, p) in kids.iter_mut().zip(&planned[..k]) {
+            *kid = match *p {
                 Planned::Top(t) => (top_bounds[t], ChildRef::node(t as u32)),
                 Planned::Task(t) => results[t],
             };
-            node.set_child(j, &b, c);
-            bounds = bounds.union(b);
         }
-        top_part[i].write(node);
-        top_bounds[i] = bounds;
+        top_bounds[i] = write_node(&mut top_part[i], &kids[..k]);
     }
     tree.bounds = if top_nodes > 0 {
         top_bounds[0]
@@ -457,8 +467,7 @@ pub(crate) fn build_bvh2(
     out: &mut crate::bvh::Bvh2,
 ) {
     use crate::bvh::Bvh2Node;
-    // The wide build's clamp, so that its leaves refine these.
-    let leaf = leaf.clamp(1, ChildRef::MAX_LEAF_PACKS * PACK as u32);
+    let leaf = leaf_limit(leaf);
     out.nodes.clear();
     out.prim_indices.clear();
     let n = ids.map_or(boxes.len(), <[u32]>::len);

@@ -43,21 +43,12 @@ impl<const W: usize, const P: usize> WideTriangles<W, P> {
         options: &CollapseOptions,
         solved: Option<SolvedTable<'_>>,
     ) -> Result<Self, CollapseError> {
-        let mut wide = Self {
-            tree: WideBvh {
-                nodes: Vec::new(),
-                pack_width: P,
-                pack_prims: Vec::new(),
-                bounds: bvh.bounds(),
-            },
-            packs: Vec::new(),
-            scratch: CollapseScratch::default(),
-        };
+        let mut wide = Self::empty();
         wide.rebuild(bvh, mesh, options, solved)?;
         Ok(wide)
     }
 
-    /// An empty tree, to build into.
+    /// An empty tree, to build into (the build sets its bounds).
     pub(crate) fn empty() -> Self {
         Self {
             tree: WideBvh {

@@ -10,14 +10,16 @@
 //! part of the input (one part per thread) at once; it finds the digits that are the same for
 //! all keys (their passes are skipped).
 //!
-//! - **MSD first** (the usual case): one parallel scatter by the most significant varying
+//! - **MSD first** (large inputs): one parallel scatter by the most significant varying
 //!   digit — each part gets its own output range per bucket from an exclusive prefix sum over
 //!   (bucket, part) — leaves ~n/1024 keys per bucket; every bucket then sorts itself by the
 //!   remaining digits, least significant first, while it sits in L1/L2, and buckets run in
 //!   parallel. Only the first scatter goes through DRAM.
-//! - **LSD** when one bucket would hold more than a quarter of the keys (or there is only one
-//!   varying digit): one parallel scatter per digit over the whole array; the parts recount
-//!   their digits before each pass after the first (with one part, the first counts serve all).
+//! - **LSD** for fewer than `MSD_MIN_KEYS` keys (the MSD pass's buckets cost more than they
+//!   save there), or when one bucket would hold more than a quarter of the keys (or there is
+//!   only one varying digit): one parallel scatter per digit over the whole array; the parts
+//!   recount their digits before each pass after the first (with one part, the first counts
+//!   serve all).
 //!
 //! Measured on the 1M sphere's 30-bit keys (2-core EPYC, medians of 11, interleaved): LSD
 //! 9.1 / 8.1 ms on 1 / 2 threads, MSD first 8.2 / 4.6 ms. On a slower 2-core EPYC (Zen 1,
@@ -39,6 +41,14 @@ pub const DIGIT_BITS: u32 = 10;
 const LOCAL_BITS: u32 = 10;
 /// Fewest keys per part: below this, splitting the work costs more than it saves.
 const MIN_PART: usize = 1 << 15;
+/// Fewest keys for the MSD-first sort; fewer are sorted LSD. Each of the MSD pass's 1024
+/// buckets costs a fixed price (its own task, and two 1024-entry digit tables to clear and
+/// sum), about 1.5 ms in all on one thread, which only an array far beyond the caches repays.
+/// Measured with `--example sort_compare` (random packed 30-bit keys, 2-core Zen 5 EPYC, one
+/// thread, medians of 7, MSD → LSD): 30K keys 1.62 → 0.13 ms, 66K 1.76 → 0.30, 300K 3.13 →
+/// 1.63, 600K 8.83 → 5.20; at 1M MSD first is the faster, 10.1 against 11.0 ms (two threads
+/// 4.9 against 6.3), and at 2M 19.0 against 25.0.
+const MSD_MIN_KEYS: usize = 3 << 18;
 
 /// An unsigned integer key that [`radix_sort_keys`] can sort.
 pub trait RadixKey: Copy + Default + Send + Sync + Ord {
@@ -125,7 +135,7 @@ fn count_all_digits<K: RadixKey, const B: usize>(keys: &[K], shifts: &[u32]) -> 
 /// equal there keep their order: the sort is stable), using `tmp` as the second buffer (its
 /// memory is reused across calls; its contents do not matter). Runs on the current rayon pool.
 pub fn radix_sort_keys<K: RadixKey>(keys: &mut Vec<K>, tmp: &mut Vec<K>, lo_bit: u32, hi_bit: u32) {
-    sort_with::<K, DIGIT_BITS, { 1 << DIGIT_BITS }>(keys, tmp, lo_bit, hi_bit);
+    sort_with::<K, DIGIT_BITS, { 1 << DIGIT_BITS }>(keys, tmp, lo_bit, hi_bit, MSD_MIN_KEYS);
 }
 
 /// [`radix_sort_keys`] with digits of `D` bits (`B` = 2^`D` buckets; both because a const
@@ -135,6 +145,7 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
     tmp: &mut Vec<K>,
     lo_bit: u32,
     hi_bit: u32,
+    msd_min: usize,
 ) {
     let n = keys.len();
     if n < 2 || hi_bit <= lo_bit {
@@ -168,7 +179,7 @@ fn sort_with<K: RadixKey, const D: u32, const B: usize>(
     let totals: Vec<usize> = (0..B)
         .map(|b| first.iter().map(|h| h[top][b] as usize).sum())
         .collect();
-    if !lower.is_empty() && totals.iter().all(|&t| t <= n / 4) {
+    if n >= msd_min && !lower.is_empty() && totals.iter().all(|&t| t <= n / 4) {
         // Most significant digit first, then each bucket on its own (see the module docs).
         let hist: Vec<[u32; B]> = first.iter().map(|h| h[top]).collect();
         scatter(keys, tmp, &hist, part_len, shifts[top]);
@@ -404,14 +415,33 @@ mod tests {
     use super::*;
     use crate::rays::Pcg32;
 
+    /// Sorts `keys` (by their low `bits`) with their indices, by each strategy: as
+    /// `radix_sort_pairs` chooses, and MSD first whatever the length.
     fn check(keys: Vec<u64>, bits: u32) {
         let mut values: Vec<u32> = (0..keys.len() as u32).collect();
         let mut expected: Vec<(u64, u32)> = keys.iter().copied().zip(values.clone()).collect();
         expected.sort(); // by key, then by original index: what a stable sort gives
-        let mut k = keys;
+        let mut k = keys.clone();
         radix_sort_pairs(&mut k, &mut values, bits);
         let got: Vec<(u64, u32)> = k.into_iter().zip(values).collect();
         assert_eq!(got, expected);
+        let mut packed: Vec<u128> = keys
+            .iter()
+            .enumerate()
+            .map(|(i, &k)| ((k as u128) << 32) | i as u128)
+            .collect();
+        sort_with::<u128, DIGIT_BITS, { 1 << DIGIT_BITS }>(
+            &mut packed,
+            &mut Vec::new(),
+            32,
+            32 + bits.min(64),
+            0,
+        );
+        let got: Vec<(u64, u32)> = packed
+            .iter()
+            .map(|&p| ((p >> 32) as u64, p as u32))
+            .collect();
+        assert_eq!(got, expected, "MSD first");
     }
 
     fn random_keys(rng: &mut Pcg32, n: usize, bits: u32) -> Vec<u64> {
@@ -468,7 +498,8 @@ mod tests {
     #[test]
     fn sorts_by_both_strategies_and_tiny_buckets() {
         let mut rng = Pcg32::new(12);
-        // ~5 keys per top-digit bucket: the MSD path's small-bucket shortcut.
+        // ~5 keys per top-digit bucket: the MSD path's small-bucket shortcut (`check` also
+        // sorts MSD first).
         check(random_keys(&mut rng, 5000, 30), 30);
         // Most keys in one top-digit bucket, low bits random: the LSD path.
         let skewed = (0..50_000)
@@ -526,7 +557,18 @@ mod tests {
                 .build()
                 .unwrap();
             let mut k = keys.clone();
-            pool.install(|| radix_sort_keys(&mut k, &mut Vec::new(), 32, 62));
+            let mut m = keys.clone();
+            pool.install(|| {
+                radix_sort_keys(&mut k, &mut Vec::new(), 32, 62);
+                sort_with::<u64, DIGIT_BITS, { 1 << DIGIT_BITS }>(
+                    &mut m,
+                    &mut Vec::new(),
+                    32,
+                    62,
+                    0,
+                );
+            });
+            assert_eq!(k, m);
             k
         };
         assert_eq!(run(1), run(2));

@@ -553,15 +553,17 @@ pub(crate) fn sorted_keys<K: LbvhKey>(boxes: &[Aabb], ids: &[u32], keys: &mut Ve
 /// Reorders `ids` (valid boxes) along the Morton curve (30-bit codes; equal codes in id
 /// order), with the LBVH's key buffers: the LBVH's first two phases, for a top-down builder
 /// whose passes run faster over primitives in curve order (see [`super::binned`]).
-/// `all_centre_sums` bounds `min + max` of every box when `ids` is all of `boxes` in order.
+/// `check`, when known, is that of `boxes` ([`super::collect_boxes`]): `ids` are then all
+/// the valid ones, and their centre bounds are known.
 pub(crate) fn sort_along_curve(
     boxes: &[Aabb],
     ids: &mut Vec<u32>,
-    all_centre_sums: Option<Aabb>,
+    check: Option<super::BoxCheck>,
     scratch: &mut LbvhScratch,
 ) {
-    let (list, centre_sums) = match all_centre_sums {
-        Some(sums) => (None, sums),
+    let (list, centre_sums) = match check {
+        Some(c) if c.all(boxes.len()) => (None, c.centre_sums),
+        Some(c) => (Some(&ids[..]), c.centre_sums),
         None => (Some(&ids[..]), super::morton::centre_sum_bounds(boxes, ids)),
     };
     let keys = &mut scratch.keys30;

@@ -276,10 +276,61 @@ impl std::fmt::Debug for BuildScratch {
     }
 }
 
-/// Writes into `ids` the primitives with finite, non-empty boxes, ascending.
-pub(crate) fn collect_valid_ids(boxes: &[Aabb], ids: &mut Vec<u32>) {
+/// What one pass over the primitives' boxes found ([`collect_boxes`], or [`BoxCheck::of`]):
+/// how many are valid (finite and non-empty), and the bounds of `min + max` of those. The
+/// builders take it so that none of them checks the boxes again: with it, a mesh with a few
+/// degenerate triangles costs one pass more than one without (the list of valid ids), not four.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct BoxCheck {
+    /// Valid boxes.
+    pub(crate) valid: usize,
+    /// The bounds of `min + max` of the valid boxes.
+    pub(crate) centre_sums: Aabb,
+}
+
+impl BoxCheck {
+    /// Checks `boxes` in one parallel pass.
+    pub(crate) fn of(boxes: &[Aabb]) -> Self {
+        boxes
+            .par_chunks(1 << 14)
+            .map(|c| {
+                let mut check = BoxCheck {
+                    valid: 0,
+                    centre_sums: Aabb::EMPTY,
+                };
+                for b in c.iter().filter(|b| b.is_valid() && b.is_finite()) {
+                    check.valid += 1;
+                    check.centre_sums = check.centre_sums.grow_point_finite(b.min + b.max);
+                }
+                check
+            })
+            .reduce(
+                || BoxCheck {
+                    valid: 0,
+                    centre_sums: Aabb::EMPTY,
+                },
+                |a, b| BoxCheck {
+                    valid: a.valid + b.valid,
+                    centre_sums: a.centre_sums.union_finite(b.centre_sums),
+                },
+            )
+    }
+
+    /// True when every one of `n` boxes is valid.
+    pub(crate) fn all(&self, n: usize) -> bool {
+        self.valid == n
+    }
+}
+
+/// Writes into `ids` the primitives with finite, non-empty boxes, ascending; `check`, when
+/// known, saves the pass that finds whether they all are.
+pub(crate) fn collect_valid_ids(boxes: &[Aabb], check: Option<BoxCheck>, ids: &mut Vec<u32>) {
     let valid = |b: &Aabb| b.is_valid() && b.is_finite();
-    if boxes.par_iter().with_min_len(1 << 12).all(valid) {
+    let all = match check {
+        Some(c) => c.all(boxes.len()),
+        None => boxes.par_iter().with_min_len(1 << 12).all(valid),
+    };
+    if all {
         // The common case, written straight into the reused buffer.
         (0..boxes.len() as u32)
             .into_par_iter()
@@ -310,20 +361,19 @@ pub fn build_lbvh_timed(
 }
 
 /// The primitives to build over and the bounds of `min + max` of their boxes: `None` for all
-/// of `boxes` when every box is valid (checked in the same pass as the bounds, unless
-/// `all_valid` already gives them), else the list of valid ones, made in `ids`.
+/// of `boxes` when every box is valid, else the list of valid ones, made in `ids`. `check`
+/// ([`collect_boxes`]'s answer) saves the pass that finds both.
 fn valid_prims<'s>(
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     ids: &'s mut Vec<u32>,
 ) -> (Option<&'s [u32]>, Aabb) {
-    match all_valid.or_else(|| morton::centre_sum_bounds_if_all_valid(boxes)) {
-        Some(sums) => (None, sums),
-        None => {
-            collect_valid_ids(boxes, ids);
-            let sums = morton::centre_sum_bounds(boxes, ids);
-            (Some(&ids[..]), sums)
-        }
+    let check = check.unwrap_or_else(|| BoxCheck::of(boxes));
+    if check.all(boxes.len()) {
+        (None, check.centre_sums)
+    } else {
+        collect_valid_ids(boxes, Some(check), ids);
+        (Some(&ids[..]), check.centre_sums)
     }
 }
 
@@ -335,22 +385,22 @@ fn build_binned_fallback(
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) {
-    collect_valid_ids(boxes, &mut scratch.ids);
+    collect_valid_ids(boxes, None, &mut scratch.ids);
     binned::build_into(boxes, options, &mut scratch.ids, &mut scratch.binned, out);
 }
 
 /// The LBVH entry point: checks the boxes (and finds the centre bounds) in one pass, unless
-/// `all_valid` already gives them, and only when some box is invalid makes the list of valid
+/// `check` already gives them, and only when some box is invalid makes the list of valid
 /// ones.
 fn build_lbvh(
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) -> LbvhTimings {
     let t = std::time::Instant::now();
-    let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+    let (ids, sums) = valid_prims(boxes, check, &mut scratch.ids);
     let n = ids.map_or(boxes.len(), <[u32]>::len);
     if n == 0 {
         out.nodes.clear();
@@ -369,21 +419,21 @@ fn build_lbvh(
 }
 
 /// The Morton builder ([`Builder::Morton`]) over `mesh`'s triangles (`boxes[i]` is triangle
-/// `i`'s box, `all_valid` as for [`build_bvh2_into_checked`]): a `W`-wide tree and its packs
+/// `i`'s box, `check` as for [`build_bvh2_into_checked`]): a `W`-wide tree and its packs
 /// of four, straight from the keys, into `tree` and `packs`. Returns how many triangles it
 /// holds.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn build_morton_wide<const W: usize>(
     mesh: &TriangleMesh<'_>,
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
     tree: &mut crate::bvh::WideBvh<W>,
     packs: &mut Vec<crate::intersect::TrianglePack<4>>,
 ) -> Result<usize, crate::bvh::CollapseError> {
     let options = options.clamped();
-    let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+    let (ids, sums) = valid_prims(boxes, check, &mut scratch.ids);
     let n = ids.map_or(boxes.len(), <[u32]>::len);
     let leaf = options.max_leaf_size;
     morton_wide::build::<W>(
@@ -403,12 +453,12 @@ pub(crate) fn build_morton_wide<const W: usize>(
 /// for inputs beyond its key format or depth limit.
 fn build_ploc(
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) {
-    let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+    let (ids, sums) = valid_prims(boxes, check, &mut scratch.ids);
     let n = ids.map_or(boxes.len(), <[u32]>::len);
     if n == 0 {
         out.nodes.clear();
@@ -421,7 +471,7 @@ fn build_ploc(
 /// The TRBVH entry point: an LBVH with one primitive per leaf, restructured.
 fn build_trbvh(
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
@@ -431,7 +481,7 @@ fn build_trbvh(
         ..*options
     };
     let mut lbvh = std::mem::take(&mut scratch.trbvh.input);
-    build_lbvh(boxes, all_valid, &fine, scratch, &mut lbvh);
+    build_lbvh(boxes, check, &fine, scratch, &mut lbvh);
     if lbvh.is_empty() {
         out.nodes.clear();
         out.prim_indices.clear();
@@ -460,8 +510,9 @@ pub fn build_bvh2_into(
 
 /// Fills `boxes` with the box of every triangle of `mesh` that can be hit, the empty box for
 /// the others (as [`TriangleMesh::hittable_bounds`]), in parallel, and returns what
-/// [`build_bvh2_into_checked`] can use: the bounds of `min + max` of every box when all are
-/// valid, else `None`. Computing them while the boxes are made saves the LBVH a pass over them.
+/// [`build_bvh2_into_checked`] can use: how many can be hit, and the bounds of `min + max` of
+/// their boxes ([`BoxCheck`]). Finding them while the boxes are made saves the builders a pass
+/// over them (and, when some triangle cannot be hit, three).
 ///
 /// Four triangles at a time, their corners transposed into SSE lanes (`simd_box::F4`): the
 /// checks (finite corners, non-zero normal) and the min/max are then one instruction per axis
@@ -474,7 +525,7 @@ pub fn build_bvh2_into(
 /// BVH8 rebuild 58.2–58.5 → 54.7–55.2 ms and 33.8–33.9 → 31.9–32.3 (finiteness then tested as
 /// `x − x == 0`; the `|x| < ∞` form here, measured later on a host running at half that speed:
 /// 113.7 / 115.0 → 110.2 / 109.6 ms and 65.5 → 63.4).
-pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> Option<Aabb> {
+pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> BoxCheck {
     use envoy_math::{Float, Lane, Mask, Vec3};
     use simd_box::F4;
     type V = Vec3<F4>;
@@ -494,22 +545,23 @@ pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> O
             )
         })
     };
-    /// Per chunk: the lane-wise bounds of `min + max`, and whether every box was valid.
-    type Sums = (V, V, bool);
+    /// Per chunk: the lane-wise bounds of `min + max` of the hittable triangles' boxes, and
+    /// how many there are.
+    type Sums = (V, V, usize);
     let init = || -> Sums {
         (
             Vec3::splat(F4::splat(f32::INFINITY)),
             Vec3::splat(F4::splat(f32::NEG_INFINITY)),
-            true,
+            0,
         )
     };
     let n = mesh.triangle_count();
-    let (sum_lo, sum_hi, ok) = crate::memory::par_fill_groups::<Aabb, Sums, 4>(
+    let (sum_lo, sum_hi, valid) = crate::memory::par_fill_groups::<Aabb, Sums, 4>(
         boxes,
         n,
         CHUNK,
         init,
-        |i, k, (sum_lo, sum_hi, ok): &mut Sums| {
+        |i, k, (sum_lo, sum_hi, count): &mut Sums| {
             // The last group repeats its last triangle in the unused lanes.
             let t: [[Vec3; 3]; 4] = std::array::from_fn(|j| mesh.triangle(i + j.min(k - 1)));
             let corner = |c: usize| {
@@ -530,9 +582,24 @@ pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> O
                 & (normal.x.simd_ne(zero) | normal.y.simd_ne(zero) | normal.z.simd_ne(zero));
             let (min, max) = (lo(lo(a, b), c), hi(hi(a, b), c));
             let s = min + max;
-            (*sum_lo, *sum_hi) = (lo(*sum_lo, s), hi(*sum_hi, s));
+            // Only the hittable lanes' sums count (a lane of ±∞ leaves the bounds alone).
+            let keep = |v: F4, none: f32| F4::select(hittable, v, F4::splat(none));
+            let (s_lo, s_hi) = (
+                V::new(
+                    keep(s.x, f32::INFINITY),
+                    keep(s.y, f32::INFINITY),
+                    keep(s.z, f32::INFINITY),
+                ),
+                V::new(
+                    keep(s.x, f32::NEG_INFINITY),
+                    keep(s.y, f32::NEG_INFINITY),
+                    keep(s.z, f32::NEG_INFINITY),
+                ),
+            );
+            (*sum_lo, *sum_hi) = (lo(*sum_lo, s_lo), hi(*sum_hi, s_hi));
             let mask = hittable.bitmask();
-            *ok &= mask == 0b1111;
+            // The repeated lanes of the last group are not counted.
+            *count += (mask & ((1 << k) - 1)).count_ones() as usize;
             let made = lane_boxes(min, max);
             std::array::from_fn(|j| {
                 if mask & (1 << j) != 0 {
@@ -542,22 +609,23 @@ pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> O
                 }
             })
         },
-        |a, b| (lo(a.0, b.0), hi(a.1, b.1), a.2 && b.2),
+        |a, b| (lo(a.0, b.0), hi(a.1, b.1), a.2 + b.2),
     );
-    ok.then(|| {
-        lane_boxes(sum_lo, sum_hi)
+    BoxCheck {
+        valid,
+        centre_sums: lane_boxes(sum_lo, sum_hi)
             .into_iter()
-            .fold(Aabb::EMPTY, Aabb::union_finite)
-    })
+            .fold(Aabb::EMPTY, Aabb::union_finite),
+    }
 }
 
-/// As [`build_bvh2_into`]; `all_valid` is [`collect_boxes`]'s answer for `boxes` (or `None`
+/// As [`build_bvh2_into`]; `check` is [`collect_boxes`]'s answer for `boxes` (or `None`
 /// when not known), and `triangles` (when given) the mesh whose triangle `i` has box
 /// `boxes[i]`, for the builders that clip primitives. Returns how many distinct primitives the
 /// tree holds (`out.prim_indices.len()` unless the builder splits primitives).
 pub(crate) fn build_bvh2_into_checked(
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     triangles: Option<&TriangleMesh<'_>>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
@@ -566,7 +634,7 @@ pub(crate) fn build_bvh2_into_checked(
     let options = options.clamped();
     // The table solved with the previous tree is not this one's.
     scratch.lbvh.collapse_solved = None;
-    let distinct = build_tree(boxes, all_valid, triangles, &options, scratch, out);
+    let distinct = build_tree(boxes, check, triangles, &options, scratch, out);
     if let Some(settings) = &options.optimize {
         crate::optimize::reinsertion::optimize(out, &options, settings);
     }
@@ -577,7 +645,7 @@ pub(crate) fn build_bvh2_into_checked(
 /// distinct primitives the tree holds.
 fn build_tree(
     boxes: &[Aabb],
-    all_valid: Option<Aabb>,
+    check: Option<BoxCheck>,
     triangles: Option<&TriangleMesh<'_>>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
@@ -593,20 +661,20 @@ fn build_tree(
             scratch.lbvh.collapse = scratch
                 .collapse_request
                 .filter(|_| options.optimize.is_none());
-            build_lbvh(boxes, all_valid, &options, scratch, out);
+            build_lbvh(boxes, check, &options, scratch, out);
             scratch.lbvh.collapse = None;
             return out.prim_indices.len();
         }
         Builder::Ploc => {
-            build_ploc(boxes, all_valid, &options, scratch, out);
+            build_ploc(boxes, check, &options, scratch, out);
             return out.prim_indices.len();
         }
         Builder::Trbvh => {
-            build_trbvh(boxes, all_valid, &options, scratch, out);
+            build_trbvh(boxes, check, &options, scratch, out);
             return out.prim_indices.len();
         }
         Builder::Morton => {
-            let (ids, sums) = valid_prims(boxes, all_valid, &mut scratch.ids);
+            let (ids, sums) = valid_prims(boxes, check, &mut scratch.ids);
             if ids.map_or(boxes.len(), <[u32]>::len) > lbvh::MAX_PRIMS {
                 // Beyond 32-bit key ranges: the binned builder, as for the LBVH.
                 build_binned_fallback(boxes, &options, scratch, out);
@@ -618,15 +686,14 @@ fn build_tree(
         }
         Builder::Sah | Builder::Binned | Builder::Sbvh => {}
     }
-    collect_valid_ids(boxes, &mut scratch.ids);
+    collect_valid_ids(boxes, check, &mut scratch.ids);
     if scratch.ids.is_empty() {
         out.nodes.clear();
         out.prim_indices.clear();
         return 0;
     }
     if options.builder == Builder::Binned && binned::curve_order_pays(boxes, &scratch.ids) {
-        // `all_valid` is only known when every box is valid, so `ids` is then all of them.
-        lbvh::sort_along_curve(boxes, &mut scratch.ids, all_valid, &mut scratch.lbvh);
+        lbvh::sort_along_curve(boxes, &mut scratch.ids, check, &mut scratch.lbvh);
     }
     match options.builder {
         Builder::Sah => *out = sah::build(&scratch.ids, boxes, &options),
@@ -779,7 +846,10 @@ mod tests {
                 let mut boxes = Vec::new();
                 let sums = collect_boxes(&mesh, &mut boxes);
                 assert_eq!(boxes.len(), mesh.triangle_count());
-                let mut expected = Some(Aabb::EMPTY);
+                let mut expected = BoxCheck {
+                    valid: 0,
+                    centre_sums: Aabb::EMPTY,
+                };
                 for (t, b) in boxes.iter().enumerate() {
                     let e = mesh.hittable_bounds(t);
                     // Bits, so that a −0 / +0 difference shows.
@@ -787,11 +857,14 @@ mod tests {
                         [b.min.to_array(), b.max.to_array()].map(|v| v.map(f32::to_bits))
                     };
                     assert_eq!(bits(b), bits(&e), "n {n}, triangle {t}");
-                    expected = expected
-                        .filter(|_| e.is_valid() && e.is_finite())
-                        .map(|s| s.grow_point_finite(e.min + e.max));
+                    if e.is_valid() && e.is_finite() {
+                        expected.valid += 1;
+                        expected.centre_sums =
+                            expected.centre_sums.grow_point_finite(e.min + e.max);
+                    }
                 }
                 assert_eq!(sums, expected, "n {n}, bad {with_bad}");
+                assert_eq!(BoxCheck::of(&boxes), expected, "n {n}, bad {with_bad}");
             }
         }
     }

@@ -232,7 +232,7 @@ pub fn partition_triangles(
     options: &BuildOptions,
 ) -> Partitioning {
     let mut ids = Vec::new();
-    collect_valid_ids(boxes, &mut ids);
+    collect_valid_ids(boxes, None, &mut ids);
     let k = k.max(1);
     match partition {
         Partition::None => Partitioning::runs(ids, 1),

@@ -4,7 +4,8 @@ mod packets;
 pub(crate) mod wide;
 
 use crate::build::{
-    BuildOptions, BuildScratch, Builder, build_bvh2_into_checked, build_morton_wide, collect_boxes,
+    BoxCheck, BuildOptions, BuildScratch, Builder, build_bvh2_into_checked, build_morton_wide,
+    collect_boxes,
 };
 use crate::bvh::{Bvh2, BvhStats, CollapseOptions, Layout, WideBvhStats};
 use crate::cluster::{ClusterStats, ClusteredTriangles, Partition};
@@ -131,7 +132,7 @@ impl TriangleBvh {
         self.expanded = OnceLock::new();
         let mut boxes = std::mem::take(&mut self.scratch.boxes);
         // The boxes, and in the same pass the check (and centre bounds) the LBVH needs.
-        let all_valid = collect_boxes(mesh, &mut boxes);
+        let check = Some(collect_boxes(mesh, &mut boxes));
         if self.options.partition != Partition::None {
             // The tree is built over clusters instead (below), from these boxes.
             self.scratch.boxes = boxes;
@@ -144,7 +145,7 @@ impl TriangleBvh {
         // With an optimiser the Morton builder makes its binary tree, collapsed as the others.
         if self.options.builder == Builder::Morton
             && self.options.optimize.is_none()
-            && self.rebuild_morton_wide(mesh, &boxes, all_valid)
+            && self.rebuild_morton_wide(mesh, &boxes, check)
         {
             self.scratch.boxes = boxes;
             return;
@@ -162,7 +163,7 @@ impl TriangleBvh {
         self.scratch.request_collapse(width.map(|w| (w, collapse)));
         self.triangles = build_bvh2_into_checked(
             &boxes,
-            all_valid,
+            check,
             Some(mesh),
             &self.options,
             &mut self.scratch,
@@ -228,20 +229,20 @@ impl TriangleBvh {
         &mut self,
         mesh: &TriangleMesh<'_>,
         boxes: &[Aabb],
-        all_valid: Option<Aabb>,
+        check: Option<BoxCheck>,
     ) -> bool {
         fn build<const W: usize>(
             this: &mut TriangleBvh,
             mesh: &TriangleMesh<'_>,
             boxes: &[Aabb],
-            all_valid: Option<Aabb>,
+            check: Option<BoxCheck>,
             mut w: WideTriangles<W, 4>,
         ) -> Option<WideTriangles<W, 4>> {
             let (tree, packs) = (&mut w.tree, &mut w.packs);
             let n = build_morton_wide::<W>(
                 mesh,
                 boxes,
-                all_valid,
+                check,
                 &this.options,
                 &mut this.scratch,
                 tree,
@@ -262,17 +263,17 @@ impl TriangleBvh {
                     Storage::Bvh4(w) => w,
                     _ => WideTriangles::empty(),
                 };
-                build(self, mesh, boxes, all_valid, w).map(Storage::Bvh4)
+                build(self, mesh, boxes, check, w).map(Storage::Bvh4)
             }
             (Layout::Bvh8, previous) => {
                 let w = match previous {
                     Storage::Bvh8(w) => w,
                     _ => WideTriangles::empty(),
                 };
-                build(self, mesh, boxes, all_valid, w).map(Storage::Bvh8)
+                build(self, mesh, boxes, check, w).map(Storage::Bvh8)
             }
             (Layout::Bvh8q, _) => {
-                build(self, mesh, boxes, all_valid, WideTriangles::empty()).map(|w| {
+                build(self, mesh, boxes, check, WideTriangles::empty()).map(|w| {
                     // The compressed nodes' boxes are not exact: the binary form is made
                     // now, from the exact ones.
                     let _ = self.expanded.set(w.tree.to_bvh2());

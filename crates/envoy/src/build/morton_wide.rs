@@ -49,7 +49,7 @@ use crate::TriangleMesh;
 use crate::bvh::{ChildRef, CollapseError, WideBvh, WideNode};
 use crate::intersect::TrianglePack;
 use crate::memory::reserve_huge;
-use envoy_math::{Aabb, Vec3};
+use envoy_math::Aabb;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -220,7 +220,11 @@ impl<const W: usize> Writer<'_, W> {
         let first = self.next_pack;
         let packs = leaf_packs(hi - lo);
         self.next_pack += packs;
-        let (mut min, mut max) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        // Grown by compare-and-select (`grow_point_finite`: one `minss`/`maxss` a coordinate),
+        // as every corner of a hittable triangle is finite: `f32::min`'s NaN handling took five
+        // instructions each, and measured 1–4% of the warm rebuild (1M sphere, BVH8, one and
+        // two threads, alternated in one process).
+        let mut bounds = Aabb::EMPTY;
         let positions = self.mesh.positions();
         let indices = self.mesh.indices();
         for p in 0..packs {
@@ -235,8 +239,11 @@ impl<const W: usize> Writer<'_, W> {
             let mesh = self.mesh;
             TrianglePack::gather_into(&mut self.packs[first + p], &ids, |i| {
                 let t = mesh.triangle(i as usize);
-                min = min.min(t[0].min(t[1].min(t[2])));
-                max = max.max(t[0].max(t[1].max(t[2])));
+                // The triangle's own box first, off the running box's dependency chain.
+                let own = Aabb::from_point(t[0])
+                    .grow_point_finite(t[1])
+                    .grow_point_finite(t[2]);
+                bounds = bounds.union_finite(own);
                 t
             });
             for (l, &id) in ids.iter().enumerate() {
@@ -244,7 +251,7 @@ impl<const W: usize> Writer<'_, W> {
             }
         }
         (
-            Aabb::new(min, max),
+            bounds,
             ChildRef::leaf((self.pack_base + first) as u32, packs as u32),
         )
     }

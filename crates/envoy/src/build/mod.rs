@@ -336,12 +336,26 @@ pub(crate) fn collect_valid_ids(boxes: &[Aabb], check: Option<BoxCheck>, ids: &m
             .into_par_iter()
             .collect_into_vec(ids);
     } else {
+        // Each chunk lists its own valid ids, and the lists are joined in order: a filtered
+        // `par_extend` (rayon's linked list of vectors for an unindexed iterator) cost about
+        // 6 ns a box, 8% of the Morton build of sponza (one degenerate triangle of 66K).
+        const CHUNK: usize = 1 << 15;
+        let parts: Vec<Vec<u32>> = boxes
+            .par_chunks(CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let base = (c * CHUNK) as u32;
+                (0..chunk.len() as u32)
+                    .filter(|&i| valid(&chunk[i as usize]))
+                    .map(|i| base + i)
+                    .collect()
+            })
+            .collect();
         ids.clear();
-        ids.par_extend(
-            (0..boxes.len() as u32)
-                .into_par_iter()
-                .filter(|&i| valid(&boxes[i as usize])),
-        );
+        ids.reserve(check.map_or(0, |c| c.valid));
+        for part in &parts {
+            ids.extend_from_slice(part);
+        }
     }
 }
 

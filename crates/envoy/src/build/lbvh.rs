@@ -65,7 +65,9 @@
 //!
 //! Per-phase times are printed by `build_phases`. What was tried and kept or dropped:
 //! - radix digits of 8 / 10 / 11 bits: 10 is fastest ([`super::radix_sort::DIGIT_BITS`]);
-//!   MSD-first sorting beats plain LSD, most on two threads (no recount passes);
+//!   MSD-first sorting beats plain LSD at 10^6 keys, most on two threads (no recount
+//!   passes); below `radix_sort::MSD_MIN_KEYS` (786K) plain LSD is the faster, on one thread
+//!   and on two;
 //! - the own sort against `rayon`'s `par_sort_unstable` on 10^6 packed keys
 //!   (`--example sort_compare`): 10.8 vs 24.9 ms on one thread, 4.9 vs 12.0 ms on two;
 //! - branch-free (conditional-move) Karras searches: 30% slower (they serialise on load

@@ -352,7 +352,7 @@ pub(crate) fn collect_valid_ids(boxes: &[Aabb], check: Option<BoxCheck>, ids: &m
             })
             .collect();
         ids.clear();
-        ids.reserve(check.map_or(0, |c| c.valid));
+        ids.reserve(parts.iter().map(Vec::len).sum());
         for part in &parts {
             ids.extend_from_slice(part);
         }
@@ -391,15 +391,16 @@ fn valid_prims<'s>(
     }
 }
 
-/// Builds with the binned builder over every valid primitive: the fallback of the builders
-/// whose limits an input exceeds.
+/// Builds with the binned builder over every valid primitive (`check` as for
+/// [`collect_valid_ids`]): the fallback of the builders whose limits an input exceeds.
 fn build_binned_fallback(
     boxes: &[Aabb],
+    check: Option<BoxCheck>,
     options: &BuildOptions,
     scratch: &mut BuildScratch,
     out: &mut Bvh2,
 ) {
-    collect_valid_ids(boxes, None, &mut scratch.ids);
+    collect_valid_ids(boxes, check, &mut scratch.ids);
     binned::build_into(boxes, options, &mut scratch.ids, &mut scratch.binned, out);
 }
 
@@ -423,7 +424,7 @@ fn build_lbvh(
     }
     if n > lbvh::MAX_PRIMS {
         // Beyond what the LBVH's node tags can count (2^31 primitives): the binned builder.
-        build_binned_fallback(boxes, options, scratch, out);
+        build_binned_fallback(boxes, check, options, scratch, out);
         return LbvhTimings::default();
     }
     let bounds_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -478,7 +479,7 @@ fn build_ploc(
         out.nodes.clear();
         out.prim_indices.clear();
     } else if n > lbvh::MAX_PRIMS || !ploc::build_into(boxes, ids, &sums, options, out) {
-        build_binned_fallback(boxes, options, scratch, out);
+        build_binned_fallback(boxes, check, options, scratch, out);
     }
 }
 
@@ -597,19 +598,9 @@ pub(crate) fn collect_boxes(mesh: &TriangleMesh<'_>, boxes: &mut Vec<Aabb>) -> B
             let (min, max) = (lo(lo(a, b), c), hi(hi(a, b), c));
             let s = min + max;
             // Only the hittable lanes' sums count (a lane of ±∞ leaves the bounds alone).
-            let keep = |v: F4, none: f32| F4::select(hittable, v, F4::splat(none));
-            let (s_lo, s_hi) = (
-                V::new(
-                    keep(s.x, f32::INFINITY),
-                    keep(s.y, f32::INFINITY),
-                    keep(s.z, f32::INFINITY),
-                ),
-                V::new(
-                    keep(s.x, f32::NEG_INFINITY),
-                    keep(s.y, f32::NEG_INFINITY),
-                    keep(s.z, f32::NEG_INFINITY),
-                ),
-            );
+            let none = |x: f32| V::splat(F4::splat(x));
+            let s_lo = V::select(hittable, s, none(f32::INFINITY));
+            let s_hi = V::select(hittable, s, none(f32::NEG_INFINITY));
             (*sum_lo, *sum_hi) = (lo(*sum_lo, s_lo), hi(*sum_hi, s_hi));
             let mask = hittable.bitmask();
             // The repeated lanes of the last group are not counted.
@@ -691,7 +682,7 @@ fn build_tree(
             let (ids, sums) = valid_prims(boxes, check, &mut scratch.ids);
             if ids.map_or(boxes.len(), <[u32]>::len) > lbvh::MAX_PRIMS {
                 // Beyond 32-bit key ranges: the binned builder, as for the LBVH.
-                build_binned_fallback(boxes, &options, scratch, out);
+                build_binned_fallback(boxes, check, &options, scratch, out);
                 return out.prim_indices.len();
             }
             let leaf = options.max_leaf_size;

@@ -106,18 +106,8 @@ pub fn centroid_bounds(boxes: &[Aabb], ids: &[u32]) -> Aabb {
 /// Bounds of `min + max` (twice the centre) of every box, or `None` when some box is empty or
 /// not finite. One parallel pass: the LBVH's validity check and centroid bounds at once.
 pub fn centre_sum_bounds_if_all_valid(boxes: &[Aabb]) -> Option<Aabb> {
-    boxes
-        .par_chunks(1 << 14)
-        .map(|c| {
-            let mut b = Aabb::EMPTY;
-            let mut ok = true;
-            for x in c {
-                ok &= x.is_valid() && x.is_finite();
-                b = b.grow_point_finite(x.min + x.max);
-            }
-            ok.then_some(b)
-        })
-        .reduce(|| Some(Aabb::EMPTY), |a, b| Some(a?.union_finite(b?)))
+    let check = super::BoxCheck::of(boxes);
+    check.all(boxes.len()).then_some(check.centre_sums)
 }
 
 /// Bounds of `min + max` (twice the centre) of the boxes named by `ids`, in parallel.

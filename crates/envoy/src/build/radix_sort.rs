@@ -46,8 +46,9 @@ const MIN_PART: usize = 1 << 15;
 /// sum), about 1.5 ms in all on one thread, which only an array far beyond the caches repays.
 /// Measured with `--example sort_compare` (random packed 30-bit keys, 2-core Zen 5 EPYC, one
 /// thread, medians of 7, MSD → LSD): 30K keys 1.62 → 0.13 ms, 66K 1.76 → 0.30, 300K 3.13 →
-/// 1.63, 600K 8.83 → 5.20; at 1M MSD first is the faster, 10.1 against 11.0 ms (two threads
-/// 4.9 against 6.3), and at 2M 19.0 against 25.0.
+/// 1.63, 600K 8.83 → 5.20 (two threads: 300K 2.37 → 1.41, 600K 4.18 → 3.42); at 1M MSD first
+/// is the faster, 10.1 against 11.0 ms (two threads 4.9 against 6.3), and at 2M 19.0 against
+/// 25.0.
 const MSD_MIN_KEYS: usize = 3 << 18;
 
 /// An unsigned integer key that [`radix_sort_keys`] can sort.
@@ -416,7 +417,7 @@ mod tests {
     use crate::rays::Pcg32;
 
     /// Sorts `keys` (by their low `bits`) with their indices, by each strategy: as
-    /// `radix_sort_pairs` chooses, and MSD first whatever the length.
+    /// `radix_sort_pairs` chooses, and MSD first wherever it applies, whatever the length.
     fn check(keys: Vec<u64>, bits: u32) {
         let mut values: Vec<u32> = (0..keys.len() as u32).collect();
         let mut expected: Vec<(u64, u32)> = keys.iter().copied().zip(values.clone()).collect();

@@ -131,7 +131,8 @@ impl TriangleBvh {
         self.straight = false;
         self.expanded = OnceLock::new();
         let mut boxes = std::mem::take(&mut self.scratch.boxes);
-        // The boxes, and in the same pass the check (and centre bounds) the LBVH needs.
+        // The boxes, and in the same pass the check (valid count, centre bounds) that every
+        // builder starts from.
         let check = Some(collect_boxes(mesh, &mut boxes));
         if self.options.partition != Partition::None {
             // The tree is built over clusters instead (below), from these boxes.

@@ -289,15 +289,18 @@ pub(crate) struct BoxCheck {
 }
 
 impl BoxCheck {
+    /// No box at all: the start of a count.
+    pub(crate) const NONE: Self = Self {
+        valid: 0,
+        centre_sums: Aabb::EMPTY,
+    };
+
     /// Checks `boxes` in one parallel pass.
     pub(crate) fn of(boxes: &[Aabb]) -> Self {
         boxes
             .par_chunks(1 << 14)
             .map(|c| {
-                let mut check = BoxCheck {
-                    valid: 0,
-                    centre_sums: Aabb::EMPTY,
-                };
+                let mut check = BoxCheck::NONE;
                 for b in c.iter().filter(|b| b.is_valid() && b.is_finite()) {
                     check.valid += 1;
                     check.centre_sums = check.centre_sums.grow_point_finite(b.min + b.max);
@@ -305,10 +308,7 @@ impl BoxCheck {
                 check
             })
             .reduce(
-                || BoxCheck {
-                    valid: 0,
-                    centre_sums: Aabb::EMPTY,
-                },
+                || BoxCheck::NONE,
                 |a, b| BoxCheck {
                     valid: a.valid + b.valid,
                     centre_sums: a.centre_sums.union_finite(b.centre_sums),
@@ -851,10 +851,7 @@ mod tests {
                 let mut boxes = Vec::new();
                 let sums = collect_boxes(&mesh, &mut boxes);
                 assert_eq!(boxes.len(), mesh.triangle_count());
-                let mut expected = BoxCheck {
-                    valid: 0,
-                    centre_sums: Aabb::EMPTY,
-                };
+                let mut expected = BoxCheck::NONE;
                 for (t, b) in boxes.iter().enumerate() {
                     let e = mesh.hittable_bounds(t);
                     // Bits, so that a −0 / +0 difference shows.
